@@ -223,9 +223,24 @@ class RigAuthor:
         return np.array([0.0, self.v[SUBNASALE, 1], self.v[NOSE_TIP, 2] - 0.095])
 
     def toward_mouth_line(self, ids: np.ndarray, amount: float) -> np.ndarray:
-        """Vertical displacement bringing vertices ``ids`` a fraction toward the mouth line."""
+        """Vertical displacement bringing the lip contours among ``ids`` a fraction toward the
+        mouth line (thinning the lips), carried smoothly onto the rest of the face.
+
+        Contour vertices (inner and outer lip lines) get ``amount`` of their distance to the
+        mouth line; every other vertex follows by harmonic (neighbour-mean) interpolation
+        toward zero at 15 mm from the lips, so nothing tears at the lip border."""
+        an = self.an
+        contours = np.concatenate([an.inner_lip_upper, an.inner_lip_lower,
+                                   an.outer_lip_upper, an.outer_lip_lower])
+        pinned = np.intersect1d(ids, contours)
+        target = np.zeros(self.V)
+        target[ids] = (self.mouth_y - self.v[ids, 1]) * amount
+        fixed = self.geo(an.lips) > 15 * MM
+        target[fixed] = 0.0
+        fixed[pinned] = True
+        field = G.smooth_field(self.graph, target, fixed, 60)
         d = np.zeros_like(self.v)
-        d[ids, 1] = (self.mouth_y - self.v[ids, 1]) * amount
+        d[:, 1] = field
         return d
 
     # ---- the shapes ----------------------------------------------------------------------
@@ -262,21 +277,21 @@ class RigAuthor:
         lip_close += up_w[:, None] * np.array([0, -2.0 * MM, 0.5 * MM])
         out["mouthClose"] = lip_close
 
-        centre = np.array([0.0, self.mouth_y, v[an.lips, 2].max() - 8 * MM])
-        rad = v - centre
-        rad[:, 2] = 0
-        inner_w = np.maximum(G.gaussian(self.geo(an.inner_lip_upper), 4 * MM),
-                             G.gaussian(self.geo(an.inner_lip_lower), 4 * MM))
         funnel = mouth_w[:, None] * np.array([0, 0, 7 * MM])
-        funnel += (inner_w * mouth_w)[:, None] * (rad * np.array([0.0, 0.35, 0.0]))
+        # the lips part into an "O": inner contours open vertically, least at the corners
+        ramp = self.hinge_ramp(14 * MM)[1]
+        open_up = G.gaussian(self.geo(an.inner_lip_upper[1:-1]), 4 * MM) * ramp
+        open_lo = G.gaussian(self.geo(an.inner_lip_lower[1:-1]), 4 * MM) * ramp
+        open_up[an.lower_lip] = 0.0
+        open_lo[an.upper_lip] = 0.0
+        funnel[:, 1] += open_up * 2.5 * MM - open_lo * 3.5 * MM
         funnel[:, 0] -= mouth_w * v[:, 0] * 0.22 * G.smoothstep(np.abs(v[:, 0]) / (25 * MM))
         out["mouthFunnel"] = funnel
         pucker = mouth_w[:, None] * np.array([0, 0, 9 * MM])
         pucker[:, 0] -= mouth_w * v[:, 0] * 0.38
         pucker += self.toward_mouth_line(an.lips, 0.25) * mouth_w[:, None]
         out["mouthPucker"] = pucker
-        shift = mouth_w[:, None] * np.array([6 * MM, 0, 0])
-        out["mouthLeft"], out["mouthRight"] = shift, -shift
+        pair("mouth", mouth_w[:, None] * np.array([6 * MM, 0, 0]))
 
         pair("mouthSmile", corner[:, None] * np.array([5 * MM, 6 * MM, -3 * MM])
              + cheek_w[:, None] * np.array([0, 2.5 * MM, 1.5 * MM]))
@@ -360,7 +375,7 @@ class RigAuthor:
 
 
 def identity_basis(v: np.ndarray, faces: np.ndarray, mirror: np.ndarray, an: Anatomy,
-                   n_smooth: int = 8) -> tuple[list[str], np.ndarray, np.ndarray]:
+                   max_degree: int = 3) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Identity variation for synthetic speakers: named proportion modes plus smooth
     low-frequency modes of the mesh graph (which also give mild asymmetry).
 
@@ -384,11 +399,12 @@ def identity_basis(v: np.ndarray, faces: np.ndarray, mirror: np.ndarray, an: Ana
         "face_width": (c * np.array([1.0, 0, 0]), 0.05),
         "face_height": (c * np.array([0, 1.0, 0]), 0.05),
         "face_depth": (c * np.array([0, 0, 1.0]), 0.06),
-        "lower_face_length": (jaw_w[:, None] * np.array([0, -1.0, 0.2]) * 0.01, 0.4),
+        "lower_face_length": (jaw_w[:, None] * np.array([0, -1.0, 0.2]) * 0.01, 0.3),
         "jaw_width": ((jaw_w * v[:, 0])[:, None] * np.array([1.0, 0, 0]), 0.07),
-        "nose_length": (nose_w[:, None] * np.array([0, -0.3, 1.0]) * 0.01, 0.1),
+        "nose_length": (nose_w[:, None] * np.array([0, -0.3, 1.0]) * 0.01, 0.06),
         "nose_width": ((nose_w * v[:, 0])[:, None] * np.array([1.0, 0, 0]), 0.07),
         "lip_thickness": ((author.lip_weight("upper") + author.lip_weight("lower"))[:, None]
+                          * author.hinge_ramp(20 * MM)[1][:, None]
                           * (v - lip_mid) * np.array([0, 1.0, 0.3]), 0.1),
         "mouth_width": ((mouth_w * v[:, 0])[:, None] * np.array([1.0, 0, 0]), 0.07),
         "eye_spacing": ((eye_w * np.tanh(v[:, 0] / (15 * MM)))[:, None]
@@ -399,14 +415,26 @@ def identity_basis(v: np.ndarray, faces: np.ndarray, mirror: np.ndarray, an: Ana
     names = list(modes)
     basis = [m for m, _ in modes.values()]
     std = [s for _, s in modes.values()]
-    smooth = G.laplacian_modes(author.graph, n_smooth)
-    for k in range(n_smooth):
-        for ax, axis in enumerate("xyz"):
-            d = np.zeros_like(v)
-            d[:, ax] = smooth[:, k] / np.abs(smooth[:, k]).max() * 0.01
-            names.append(f"smooth{k}_{axis}")
-            basis.append(d)
-            std.append(0.12 / (1 + 0.5 * k))
+    # Smooth fields of position (Legendre products up to degree 3 over the face's extent):
+    # unlike graph-Laplacian modes they cannot crush the tiny triangles at the mouth corners,
+    # because tightly packed vertices always move together.
+    lo, hi = v.min(0), v.max(0)
+    xn = 2 * (v - lo) / (hi - lo) - 1
+    leg = [np.ones(len(v)), xn[:, 0], 0.5 * (3 * xn[:, 0] ** 2 - 1),
+           0.5 * (5 * xn[:, 0] ** 3 - 3 * xn[:, 0])]
+    legy = [np.ones(len(v)), xn[:, 1], 0.5 * (3 * xn[:, 1] ** 2 - 1),
+            0.5 * (5 * xn[:, 1] ** 3 - 3 * xn[:, 1])]
+    for i in range(4):
+        for j in range(4 - i):
+            if i + j < 2 or i + j > max_degree:
+                continue  # constant and linear fields are pose/scale, handled above
+            f = leg[i] * legy[j]
+            for ax, axis in enumerate("xyz"):
+                d = np.zeros_like(v)
+                d[:, ax] = f * 0.01
+                names.append(f"poly{i}{j}_{axis}")
+                basis.append(d)
+                std.append(0.12 if i + j == 2 else 0.08)
     return names, np.stack(basis), np.asarray(std)
 
 

@@ -115,8 +115,11 @@ def fit_template_and_expressions(points: Tensor, template0: Tensor, shapes: Tens
     """Jointly fit a free per-speaker template and per-frame coefficients.
 
     Alternates ``template = mean_t(points_t − shapes·c_t)`` and a bounded coefficient fit.
-    Bounded coefficients (≥ 0 for most shapes) make the template the speaker's *rest* face,
-    not the average face over the clip.
+    The split between template and coefficients is not unique (a shape held at a constant
+    weight in every frame could live in either), so after each round every shape's smallest
+    weight over the frames is moved into the template: each shape is at rest (its lower bound)
+    in at least one frame. The template is then the speaker's *rest* face, not the average
+    face over the clip.
 
     Returns:
         template (V, 3) and coefficients (T, K).
@@ -124,7 +127,11 @@ def fit_template_and_expressions(points: Tensor, template0: Tensor, shapes: Tens
     template = template0
     coeffs = torch.zeros(points.shape[0], shapes.shape[0], dtype=points.dtype,
                          device=points.device)
+    lo = bounds[:, 0].to(points)
     for _ in range(rounds):
         template = (points - torch.einsum("tk,kvc->tvc", coeffs, shapes)).mean(0)
         coeffs = fit_expressions(points, template, shapes, bounds, vertex_weights, ridge, iters)
+        rest = coeffs.min(0).values - lo
+        template = template + torch.einsum("k,kvc->vc", rest, shapes)
+        coeffs = coeffs - rest
     return template, coeffs
