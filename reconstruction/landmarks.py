@@ -1,0 +1,425 @@
+"""Per-frame face landmarks with MediaPipe face mesh (0.10.21, 478 points with iris).
+
+The mesh runs in tracking mode (``static_image_mode=False``): the face detector runs only when
+tracking is lost, so a frame costs ~3.6 ms at 360x288 here (one face). One face track is
+followed per video:
+
+- the largest face at the start (landmark bounding-box area), then, frame by frame, the face
+  nearest to the previous position (landmark centroid);
+- a short-range face detector is also run on the first frame and every ``check_every`` frames
+  (~1.5 ms each) to count faces. Only when it sees two or more faces does tracking switch to a
+  mesh that follows up to ``max_faces`` faces at once (~2x the cost per frame), so that the
+  nearest face can be picked. ``n_faces_max`` and a warning report it.
+
+Output coordinates: x, y in image pixels (MediaPipe's normalised x * width, y * height; 0 at
+the top-left image corner), z in the same pixel scale (MediaPipe z * width; smaller = nearer
+the camera, origin near the head centre).
+
+Decisions (measured on scikit-image's astronaut, see ``tests/test_landmarks.py``):
+- frames without the face: gaps up to ``interp_gap_s`` (0.5 s) are filled by linear
+  interpolation in time (held constant at the video's start/end) and marked ``valid = False``;
+- longer gaps ("a face that disappears for seconds") are filled the same way so the arrays stay
+  finite, marked ``valid = False``, listed in ``gaps`` and reported in ``warnings``; pass
+  ``fail_gap_s`` to refuse them instead;
+- fewer than 50 % of frames with the face: ``InputError('a face was found in only N % of
+  frames (< 50 %)')``; no face at all: ``InputError('no face found ...')``;
+- very small faces: the detector works on a 128x128 view of the whole frame, so faces narrower
+  than about 1/10 of the frame's longer side are missed (40 px face on a 360x288 frame: found;
+  on 640x480: not found, which gives the ``no face found`` error with that hint);
+- a face rotated 90 deg (or 180 deg) in the image plane is detected and tracked by MediaPipe
+  itself (its detector estimates the roll from the eyes); landmarks stay in the frame's own
+  pixel coordinates, so the fitting sees a rolled head pose.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .video import VideoReader
+
+__all__ = ["N_LANDMARKS", "FaceLandmarker", "LandmarkTrack", "detect_landmarks",
+           "track_landmarks"]
+
+#: 468 face-mesh points + 10 iris points (refine_landmarks=True).
+N_LANDMARKS = 478
+
+# A serialized NormalizedLandmarkList of face mesh output is 478 repeated sub-messages of
+# exactly 17 bytes: tag 0x0a, length 15, then x, y, z as fixed32 fields (tags 0x0d, 0x15, 0x1d).
+# Reading that buffer with numpy is ~25x faster than a Python loop over the 478 protos; the
+# layout is verified on every call and the slow path used if it ever differs.
+_LM_DTYPE = np.dtype([("tag", "u1"), ("len", "u1"), ("tx", "u1"), ("x", "<f4"),
+                      ("ty", "u1"), ("y", "<f4"), ("tz", "u1"), ("z", "<f4")])
+_LM_LAYOUT = (0x0A, 15, 0x0D, 0x15, 0x1D)
+
+
+def _normalized_xyz(landmark_list: Any) -> np.ndarray:
+    """float32 (N, 3) normalised x, y, z of a mediapipe NormalizedLandmarkList."""
+    buf = landmark_list.SerializeToString()
+    if len(buf) % _LM_DTYPE.itemsize == 0:
+        rec = np.frombuffer(buf, dtype=_LM_DTYPE)
+        if (np.all(rec["tag"] == _LM_LAYOUT[0]) and np.all(rec["len"] == _LM_LAYOUT[1])
+                and np.all(rec["tx"] == _LM_LAYOUT[2]) and np.all(rec["ty"] == _LM_LAYOUT[3])
+                and np.all(rec["tz"] == _LM_LAYOUT[4])):
+            out = np.empty((rec.shape[0], 3), np.float32)
+            out[:, 0], out[:, 1], out[:, 2] = rec["x"], rec["y"], rec["z"]
+            return out
+    return np.array([(p.x, p.y, p.z) for p in landmark_list.landmark], dtype=np.float32)
+
+
+@contextlib.contextmanager
+def _quiet_native_stderr(enabled: bool = True) -> Iterator[None]:
+    """Silence C-level writes to fd 2 (TFLite/absl start-up lines) while MediaPipe loads.
+
+    Those lines would break the CLI's one-line error contract; Python-level stderr is restored
+    untouched afterwards.
+    """
+    if not enabled:
+        yield
+        return
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2 (embedded interpreters)
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+def _settle(graph: Any) -> None:
+    """Wait until a (re)started graph's worker threads are idle.
+
+    MediaPipe opens its calculators on worker threads after ``start_run`` and logs from there;
+    waiting keeps those lines inside the silenced window. ``_graph`` is the solution's private
+    CalculatorGraph (mediapipe 0.10.21 is pinned); without it this is a no-op.
+    """
+    inner = getattr(graph, "_graph", None)
+    if inner is not None and hasattr(inner, "wait_until_idle"):
+        inner.wait_until_idle()
+
+
+class FaceLandmarker:
+    """MediaPipe face mesh (tracking mode) plus a face counter; a reusable context manager.
+
+    Args:
+        max_faces: faces the multi-face mesh follows once several faces are seen (>= 2).
+        min_detection_confidence, min_tracking_confidence: MediaPipe's thresholds.
+        check_every: run the face counter every this many frames (and on the first).
+        quiet: hide MediaPipe's native start-up log lines on stderr.
+
+    Call :meth:`reset` between videos (``track_landmarks`` does) so that tracking state never
+    crosses from one video into the next. Close it (or use ``with``) to free the graphs.
+    """
+
+    def __init__(self, max_faces: int = 2, min_detection_confidence: float = 0.5,
+                 min_tracking_confidence: float = 0.5, check_every: int = 10,
+                 quiet: bool = True) -> None:
+        if max_faces < 2:
+            raise ValueError(f"max_faces must be >= 2, got {max_faces}")
+        import mediapipe as mp  # lazy: heavy import, only needed when landmarks are wanted
+
+        self.quiet = quiet
+        self._fm = mp.solutions.face_mesh
+        self._fd = mp.solutions.face_detection
+        self.max_faces = max_faces
+        self.check_every = max(1, int(check_every))
+        self._conf = (min_detection_confidence, min_tracking_confidence)
+        self._multi: Any = None
+        with _quiet_native_stderr(quiet):
+            self._single = self._make_mesh(1)
+            self._counter = self._fd.FaceDetection(
+                model_selection=0, min_detection_confidence=min_detection_confidence)
+            _settle(self._counter)
+        self._multi_mode = False
+        self._frame = 0
+        # graphs whose native start-up lines (printed on their first busy frame) may still come
+        self._noisy: set[int] = {id(self._single), id(self._counter)}
+
+    def _run(self, graph: Any, frame: np.ndarray) -> Any:
+        """graph.process(frame), silenced until the graph has produced one result."""
+        if id(graph) not in self._noisy:
+            return graph.process(frame)
+        with _quiet_native_stderr(self.quiet):
+            res = graph.process(frame)
+        if getattr(res, "multi_face_landmarks", None) or getattr(res, "detections", None):
+            self._noisy.discard(id(graph))
+        return res
+
+    def _make_mesh(self, n: int) -> Any:
+        mesh = self._fm.FaceMesh(static_image_mode=False, max_num_faces=n, refine_landmarks=True,
+                                 min_detection_confidence=self._conf[0],
+                                 min_tracking_confidence=self._conf[1])
+        _settle(mesh)
+        return mesh
+
+    def __enter__(self) -> FaceLandmarker:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Free the MediaPipe graphs (idempotent)."""
+        for g in (self._single, self._multi, self._counter):
+            if g is not None:
+                g.close()
+        self._single = self._multi = self._counter = None
+
+    def reset(self) -> None:
+        """Forget the tracking state (start of a new video)."""
+        if self._single is None:
+            raise RuntimeError("FaceLandmarker is closed")
+        with _quiet_native_stderr(self.quiet):
+            for g in (self._single, self._multi, self._counter):
+                if g is not None:
+                    g.reset()
+                    _settle(g)
+                    self._noisy.add(id(g))  # models load (and log) again on first use
+        self._multi_mode = False
+        self._frame = 0
+
+    def process(self, frame: np.ndarray) -> tuple[list[np.ndarray], int]:
+        """Landmarks of the faces in one frame of a video (frames must come in order).
+
+        Args:
+            frame: RGB uint8 (H, W, 3), C-contiguous.
+
+        Returns:
+            faces: one float32 (478, 3) array per face: x, y in pixels, z * width.
+            n_counted: faces the counter saw on this frame (-1 when it did not run).
+        """
+        if self._single is None:
+            raise RuntimeError("FaceLandmarker is closed")
+        if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"expected an RGB uint8 (H, W, 3) frame, got {frame.dtype} "
+                             f"{frame.shape}")
+        frame = np.ascontiguousarray(frame)  # no copy for decoder output
+        h, w = frame.shape[:2]
+        n_counted = -1
+        if not self._multi_mode and self._frame % self.check_every == 0:
+            det = self._run(self._counter, frame).detections
+            n_counted = len(det) if det else 0
+            if n_counted >= 2:
+                # Several faces: from now on follow all of them (up to max_faces) so the caller
+                # can keep the one nearest its track. Kept for the rest of the video.
+                if self._multi is None:
+                    with _quiet_native_stderr(self.quiet):
+                        self._multi = self._make_mesh(self.max_faces)
+                    self._noisy.add(id(self._multi))
+                self._multi_mode = True
+        self._frame += 1
+        mesh = self._multi if self._multi_mode else self._single
+        res = self._run(mesh, frame).multi_face_landmarks
+        faces: list[np.ndarray] = []
+        scale = np.array([w, h, w], np.float32)
+        for lm in res or ():
+            xyz = _normalized_xyz(lm)
+            if xyz.shape[0] == N_LANDMARKS:
+                faces.append(xyz * scale)
+        return faces, n_counted
+
+
+@dataclass
+class LandmarkTrack:
+    """One face's landmarks over a video.
+
+    Attributes:
+        landmarks: float32 (T, 478, 3): x, y in image pixels, z in the same pixel scale
+            (MediaPipe z * image width). Finite everywhere: frames without the face are
+            interpolated (see ``valid``).
+        valid: bool (T,): True where the face was detected in that frame.
+        times: float64 (T,): frame times in seconds from the container (first frame = 0).
+        image_size: (width, height) in pixels.
+        detection_rate: fraction of frames where the face was detected, in [0, 1].
+        gaps: (start_s, end_s) per run of frames without the face; start = time of its first
+            frame, end = time of the next detected frame (or the video's end + one frame).
+        n_faces_max: most faces seen in one frame (counter or mesh).
+        warnings: human-readable notes (several faces, long gaps, re-acquisition).
+        interp_gap_s: gaps up to this long count as interpolated, longer ones as long gaps.
+        source: the video path, if known.
+    """
+
+    landmarks: np.ndarray
+    valid: np.ndarray
+    times: np.ndarray
+    image_size: tuple[int, int]
+    detection_rate: float
+    gaps: list[tuple[float, float]] = field(default_factory=list)
+    n_faces_max: int = 1
+    warnings: list[str] = field(default_factory=list)
+    interp_gap_s: float = 0.5
+    source: str = ""
+
+    @property
+    def long_gaps(self) -> list[tuple[float, float]]:
+        """Gaps longer than ``interp_gap_s`` (their frames are filled but unreliable)."""
+        return [g for g in self.gaps if g[1] - g[0] > self.interp_gap_s + 1e-9]
+
+
+def _centre_size(face: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centroid (2,) and sqrt of the bounding-box area (pixels) of a (478, 3) face."""
+    xy = face[:, :2]
+    lo, hi = xy.min(0), xy.max(0)
+    return (lo + hi) * 0.5, float(np.sqrt(max((hi - lo).prod(), 1e-6)))
+
+
+def _find_gaps(found: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) frame index ranges where ``found`` is False."""
+    miss = (~found).astype(np.int8)
+    edges = np.diff(np.concatenate([[0], miss, [0]]))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
+
+
+def _fill(lm: np.ndarray, found: np.ndarray, times: np.ndarray) -> None:
+    """Linear interpolation in time of the frames where ``found`` is False (in place)."""
+    miss = np.flatnonzero(~found)
+    if miss.size == 0:
+        return
+    ok = np.flatnonzero(found)
+    nxt = np.searchsorted(ok, miss)  # index into ok of the next found frame
+    prv = np.clip(nxt - 1, 0, ok.size - 1)
+    nxt = np.clip(nxt, 0, ok.size - 1)
+    i0, i1 = ok[prv], ok[nxt]
+    span = times[i1] - times[i0]
+    w = np.where(span > 0, (times[miss] - times[i0]) / np.where(span > 0, span, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0).astype(np.float32)[:, None, None]  # edges: hold the nearest
+    lm[miss] = (1.0 - w) * lm[i0] + w * lm[i1]
+
+
+def track_landmarks(frames: Iterable[tuple[float, np.ndarray]], *,
+                    source: str | os.PathLike[str] = "<frames>",
+                    landmarker: FaceLandmarker | None = None, max_faces: int = 2,
+                    interp_gap_s: float = 0.5, fail_gap_s: float | None = None,
+                    min_detection_rate: float = 0.5) -> LandmarkTrack:
+    """Follow one face through ``(time_s, frame RGB uint8 (H, W, 3))`` pairs.
+
+    Args:
+        frames: e.g. :func:`~stylespeaker.reconstruction.video.iter_frames` (streamed; frames
+            are not kept).
+        source: path named in errors and in the result.
+        landmarker: an open :class:`FaceLandmarker` to reuse (it is reset, not closed);
+            default: a new one, closed on return.
+        max_faces: faces followed at once when several are seen (new landmarker only).
+        interp_gap_s: gaps up to this long (s) are ordinary interpolated gaps.
+        fail_gap_s: if set, a gap longer than this (s) raises InputError instead of a warning.
+        min_detection_rate: below this fraction of detected frames, raise InputError.
+
+    Raises:
+        InputError: no frame, no face, too few detected frames, or a gap over ``fail_gap_s``.
+    """
+    own = landmarker is None
+    lmk = FaceLandmarker(max_faces=max_faces) if own else landmarker
+    assert lmk is not None
+    try:
+        lmk.reset()
+        out: list[np.ndarray | None] = []
+        times: list[float] = []
+        warnings: list[str] = []
+        n_faces_max = 0
+        size: tuple[int, int] = (0, 0)
+        last_c: np.ndarray | None = None  # centroid of the last accepted face
+        last_s = 0.0  # its size
+        last_t = -np.inf
+        for t, frame in frames:
+            if not times:
+                size = (int(frame.shape[1]), int(frame.shape[0]))
+            faces, counted = lmk.process(frame)
+            n_faces_max = max(n_faces_max, counted, len(faces))
+            times.append(float(t))
+            pick: np.ndarray | None = None
+            if len(faces) == 1 and last_c is None:
+                pick = faces[0]
+            elif faces:
+                cs = [_centre_size(f) for f in faces]
+                if last_c is None:  # the start of the track: the largest face
+                    k = int(np.argmax([s for _, s in cs]))
+                else:
+                    dist = [float(np.linalg.norm(c - last_c)) for c, _ in cs]
+                    k = int(np.argmin(dist))
+                    # Within a short gap, a face far from the track is someone else: skip it.
+                    # After a longer loss the nearest face re-acquires the track.
+                    if dist[k] > 1.5 * last_s and t - last_t <= interp_gap_s:
+                        k = -1
+                    elif dist[k] > 1.5 * last_s:
+                        warnings.append(f"the track was re-acquired at {t:.2f} s, "
+                                        f"{t - last_t:.2f} s after it was lost and far from "
+                                        "there; it may be another person")
+                if k >= 0:
+                    pick = faces[k]
+            if pick is not None:
+                last_c, last_s = _centre_size(pick)
+                last_t = t
+            out.append(pick)
+    finally:
+        if own:
+            lmk.close()
+
+    src = os.fspath(source)
+    T = len(out)
+    if T == 0:
+        raise InputError(src, "no video frame")
+    found = np.array([f is not None for f in out], dtype=bool)
+    n_found = int(found.sum())
+    if n_found == 0:
+        raise InputError(src, "no face found (faces narrower than about 1/10 of the frame are "
+                              "missed)")
+    rate = n_found / T
+    if rate < min_detection_rate:
+        raise InputError(src, f"a face was found in only {int(100 * rate)} % of frames "
+                              f"(< {round(100 * min_detection_rate)} %)")
+    t_arr = np.asarray(times, dtype=np.float64)
+    lm = np.zeros((T, N_LANDMARKS, 3), np.float32)
+    lm[found] = np.stack([f for f in out if f is not None])
+    _fill(lm, found, t_arr)
+
+    dt = float(np.median(np.diff(t_arr))) if T > 1 else 0.0
+    gaps: list[tuple[float, float]] = []
+    for a, b in _find_gaps(found):
+        end = float(t_arr[b]) if b < T else float(t_arr[-1]) + dt
+        gaps.append((float(t_arr[a]), end))
+        length = end - float(t_arr[a])
+        if fail_gap_s is not None and length > fail_gap_s:
+            raise InputError(src, f"the face is lost for {length:.2f} s "
+                                  f"({t_arr[a]:.2f}-{end:.2f} s), longer than {fail_gap_s:g} s")
+        if length > interp_gap_s + 1e-9:
+            warnings.append(f"the face is lost for {length:.2f} s ({t_arr[a]:.2f}-{end:.2f} s); "
+                            "those frames are interpolated and marked invalid")
+    if n_faces_max >= 2:
+        warnings.insert(0, f"several faces seen (up to {n_faces_max} in a frame); following "
+                           "one track: the largest face at the start, then the nearest")
+    return LandmarkTrack(landmarks=lm, valid=found, times=t_arr, image_size=size,
+                         detection_rate=rate, gaps=gaps, n_faces_max=max(n_faces_max, 1),
+                         warnings=warnings, interp_gap_s=interp_gap_s, source=src)
+
+
+def detect_landmarks(path: str | os.PathLike[str], *, max_frames: int | None = None,
+                     landmarker: FaceLandmarker | None = None, max_faces: int = 2,
+                     interp_gap_s: float = 0.5, fail_gap_s: float | None = None
+                     ) -> LandmarkTrack:
+    """Decode a video and follow one face through it (see :func:`track_landmarks`).
+
+    Returns:
+        LandmarkTrack with ``times`` from the container's timestamps.
+
+    Raises:
+        InputError: bad video (see ``video.py``) or the face problems of track_landmarks.
+    """
+    with VideoReader(path, max_frames) as reader:
+        return track_landmarks(reader, source=path, landmarker=landmarker, max_faces=max_faces,
+                               interp_gap_s=interp_gap_s, fail_gap_s=fail_gap_s)
