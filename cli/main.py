@@ -1,3 +1,194 @@
-"""Entry point placeholder, replaced below."""
-def main() -> None:  # pragma: no cover
-    print("stylespeaker")
+"""The ``stylespeaker`` command line: a thin Typer layer over the Python API.
+
+Every command turns bad input into exactly one line ``error: <path>: <problem>`` on stderr and
+exit status 1 (usage errors keep Typer's status 2). Set ``STYLESPEAKER_DEBUG=1`` to get
+tracebacks for unexpected failures.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+
+from stylespeaker.reconstruction.errors import InputError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+app = typer.Typer(
+    name="stylespeaker",
+    help="Speech-driven 3D facial animation that adapts to unseen speakers (StyleSpeaker).\n\n"
+         "Example: stylespeaker demo -o demo_out",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version() -> str:
+    try:
+        return version("stylespeaker")
+    except PackageNotFoundError:  # running from a source tree without installing
+        return "unknown"
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        typer.echo(f"stylespeaker {_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version_: Annotated[bool, typer.Option("--version", callback=_version_callback,
+                                           is_eager=True, help="Print the version.")] = False,
+) -> None:
+    """Speech-driven 3D facial animation that adapts to unseen speakers (StyleSpeaker)."""
+
+
+def fail(path: str | os.PathLike[str], problem: str) -> typer.Exit:
+    """Print the one-line error and return the Exit to raise."""
+    typer.echo(f"error: {os.fspath(path)}: {' '.join(problem.split())}", err=True)
+    return typer.Exit(1)
+
+
+def cli_errors(fn: F) -> F:
+    """Map InputError (and unexpected failures) to one stderr line and exit status 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except InputError as e:
+            raise fail(e.path, e.problem) from None
+        except KeyboardInterrupt:
+            typer.echo("error: interrupted", err=True)
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as e:  # noqa: BLE001 - last resort: never a traceback for users
+            if os.environ.get("STYLESPEAKER_DEBUG"):
+                raise
+            raise fail(fn.__name__.replace("_", "-"),
+                       f"internal error: {type(e).__name__}: {e} "
+                       "(set STYLESPEAKER_DEBUG=1 for a traceback)") from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _progress(quiet: bool, label: str):
+    """A rich progress bar (only on a terminal and without --quiet); yields a callback
+    ``cb(done, total)``."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def ctx():
+        if quiet or not sys.stderr.isatty():
+            yield None
+            return
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        with Progress(TextColumn(label), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeRemainingColumn(), transient=True) as prog:
+            task = prog.add_task(label, total=None)
+
+            def cb(done: int, total: int) -> None:
+                prog.update(task, completed=done, total=total)
+
+            yield cb
+
+    return ctx()
+
+
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
+Force = Annotated[bool, typer.Option("--force", help="Overwrite existing outputs.")]
+Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda (default auto).")]
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` → cuda when available, else cpu; refuses unknown names and absent CUDA."""
+    import torch
+
+    d = device.lower()
+    if d == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if d not in ("cpu", "cuda") and not d.startswith("cuda:"):
+        raise InputError("--device", f"unknown device {device!r} (use auto, cpu or cuda)")
+    if d.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device", "CUDA is not available on this machine")
+    return d
+
+
+@app.command(epilog="Example:\n\n  stylespeaker render talk.npz -o talk.mp4 --audio talk.wav")
+@cli_errors
+def render(
+    meshseq: Annotated[Path, typer.Argument(help="A MeshSequence .npz file.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The .mp4 to write.")],
+    audio: Annotated[Path | None, typer.Option("--audio", help="Audio to mux (any format "
+                                               "ffmpeg reads), aligned to frame 0.")] = None,
+    size: Annotated[int, typer.Option("--size", help="Image size in pixels.")] = 512,
+    textured: Annotated[bool, typer.Option("--textured/--shaded", help="Texture the default "
+                                           "face model's mesh (468 vertices only).")] = False,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Render a MeshSequence to an H.264 mp4 (512×512, smooth shaded), optionally with audio."""
+    from stylespeaker.reconstruction.fileio import check_output
+    from stylespeaker.reconstruction.mesh_sequence import load_mesh_sequence
+    from stylespeaker.reconstruction.render import render_mesh_sequence
+
+    if output.suffix.lower() != ".mp4":
+        raise InputError(output, "the output must be an .mp4 file")
+    seq = load_mesh_sequence(meshseq)
+    if audio is not None and not audio.is_file():
+        raise InputError(audio, "file not found")
+    check_output(output, force)
+    kwargs: dict[str, Any] = {}
+    if textured:
+        from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
+
+        fm = load_face_model()
+        if seq.num_vertices != fm.num_vertices:
+            raise InputError(meshseq, f"--textured needs the default face model's "
+                             f"{fm.num_vertices} vertices, this sequence has {seq.num_vertices}")
+        kwargs.update(uv=fm.arrays.uv, texture=astronaut_texture())
+    with _progress(quiet, "rendering") as cb:
+        render_mesh_sequence(seq, output, audio=audio, size=size, force=force, progress=cb,
+                             device=resolve_device(device), **kwargs)
+    if not quiet:
+        typer.echo(f"wrote {output}")
+
+
+@app.command(epilog="Example:\n\n  stylespeaker demo -o demo_out")
+@cli_errors
+def demo(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")] = Path(
+        "demo_out"),
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Offline demo. For now: the face-model showcase (every blendshape on the textured
+    template, with a head turn and an audio click at each shape's peak) as an mp4."""
+    from stylespeaker.reconstruction.showcase import render_showcase
+
+    with _progress(quiet, "rendering showcase") as cb:
+        paths = render_showcase(output, force=force, progress=cb)
+    if not quiet:
+        for kind, p in paths.items():
+            typer.echo(f"{kind}: {p}")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -45,7 +45,7 @@ class FaceModelArrays:
         identity_std: (J,) standard deviation of each identity coefficient.
         regions: name → sorted int64 vertex indices.
         mirror: (V,) int64 index of each vertex's left/right partner.
-        uv: (V, 2) texture coordinates (u right, v down, in [0, 1]) into
+        uv: (V, 2) texture coordinates (u right, v up, in [0, 1]) into
             :func:`astronaut_texture`.
         model_id: identifier stored in files and checkpoints.
     """
@@ -118,6 +118,7 @@ def build_face_model_arrays() -> FaceModelArrays:
     id_names, id_basis, id_std = R.identity_basis(template, faces, mirror, an)
     size = base["image_size"].astype(np.float64)
     uv = base["landmarks"][:468, :2].astype(np.float64) / size
+    uv[:, 1] = 1.0 - uv[:, 1]  # v up (the OBJ convention the renderer uses)
     names = tuple(shapes)
     return FaceModelArrays(
         template=template.astype(np.float32),

@@ -17,6 +17,13 @@ from pathlib import Path
 from .errors import InputError
 
 
+def _umask_mode(directory: bool) -> int:
+    """Permissions a plain open()/mkdir() would give (mkstemp/mkdtemp use 0600/0700)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return (0o777 if directory else 0o666) & ~mask
+
+
 def check_output(path: str | os.PathLike[str], force: bool = False) -> Path:
     """Validate an output path before any work is done.
 
@@ -54,6 +61,7 @@ def atomic_path(path: str | os.PathLike[str], force: bool = False) -> Iterator[P
         yield tmp_path
         if final.is_dir():
             shutil.rmtree(final)
+        os.chmod(tmp_path, _umask_mode(False))
         os.replace(tmp_path, final)
     except OSError as e:
         tmp_path.unlink(missing_ok=True)
@@ -75,6 +83,7 @@ def atomic_dir(path: str | os.PathLike[str], force: bool = False) -> Iterator[Pa
         raise InputError(final, f"cannot write: {e.strerror or e}") from None
     try:
         yield tmp_path
+        os.chmod(tmp_path, _umask_mode(True))
         if final.exists():
             if final.is_dir():
                 shutil.rmtree(final)

@@ -1,0 +1,170 @@
+"""The command line: help, errors as one line with exit 1, render, demo."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stylespeaker.cli.main import app
+from stylespeaker.reconstruction.face_model import load_face_model
+from stylespeaker.reconstruction.mesh_sequence import MeshSequence
+
+runner = CliRunner()
+
+
+def one_error_line(result, path: str | os.PathLike[str]) -> str:
+    assert result.exit_code == 1, result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith(f"error: {os.fspath(path)}: "), lines[0]
+    assert "Traceback" not in result.output
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def small_seq(tmp_path_factory) -> Path:
+    fm = load_face_model()
+    c = np.zeros((12, fm.num_shapes), np.float32)
+    c[:, fm.shape_index("jawOpen")] = np.linspace(0, 0.8, 12)
+    verts = fm(__import__("torch").from_numpy(c)).numpy()
+    seq = MeshSequence(vertices=verts, faces=fm.faces, fps=30.0, template=fm.template.numpy())
+    p = tmp_path_factory.mktemp("cli") / "small.npz"
+    seq.save(p)
+    return p
+
+
+def test_help_lists_commands_with_examples():
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0
+    for cmd in ("render", "demo"):
+        assert cmd in r.output
+    r = runner.invoke(app, ["render", "--help"])
+    assert r.exit_code == 0 and "Example" in r.output
+
+
+def test_version():
+    r = runner.invoke(app, ["--version"])
+    assert r.exit_code == 0 and r.output.startswith("stylespeaker ")
+
+
+def test_unknown_option_is_usage_error():
+    r = runner.invoke(app, ["render", "--bogus"])
+    assert r.exit_code == 2
+
+
+def test_render_writes_mp4(small_seq, tmp_path):
+    out = tmp_path / "out.mp4"
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--size", "128", "-q"])
+    assert r.exit_code == 0, r.output
+    assert out.stat().st_size > 1000
+
+
+def test_render_textured(small_seq, tmp_path):
+    out = tmp_path / "tex.mp4"
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--size", "128",
+                            "--textured", "-q"])
+    assert r.exit_code == 0, r.output
+
+
+def test_render_missing_input(tmp_path):
+    missing = tmp_path / "nope.npz"
+    r = runner.invoke(app, ["render", str(missing), "-o", str(tmp_path / "o.mp4")])
+    one_error_line(r, missing)
+    assert not (tmp_path / "o.mp4").exists()
+
+
+def test_render_malformed_input(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_text("not an archive")
+    r = runner.invoke(app, ["render", str(bad), "-o", str(tmp_path / "o.mp4")])
+    one_error_line(r, bad)
+    assert not (tmp_path / "o.mp4").exists()
+
+
+def test_render_truncated_input(small_seq, tmp_path):
+    data = small_seq.read_bytes()
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(data[: len(data) // 2])
+    r = runner.invoke(app, ["render", str(cut), "-o", str(tmp_path / "o.mp4")])
+    one_error_line(r, cut)
+
+
+def test_render_existing_output_needs_force(small_seq, tmp_path):
+    out = tmp_path / "exists.mp4"
+    out.write_bytes(b"keep")
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--size", "64"])
+    one_error_line(r, out)
+    assert out.read_bytes() == b"keep"
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--size", "64",
+                            "--force", "-q"])
+    assert r.exit_code == 0 and out.stat().st_size > 100
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores directory permissions")
+def test_render_unwritable_output(small_seq, tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    out = ro / "o.mp4"
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out)])
+    one_error_line(r, out)
+
+
+def test_render_output_in_missing_folder_under_a_file(small_seq, tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = blocker / "o.mp4"
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out)])
+    one_error_line(r, out)
+
+
+def test_render_wrong_suffix(small_seq, tmp_path):
+    out = tmp_path / "o.avi"
+    one_error_line(runner.invoke(app, ["render", str(small_seq), "-o", str(out)]), out)
+
+
+def test_render_bad_audio(small_seq, tmp_path):
+    audio = tmp_path / "a.wav"
+    audio.write_text("no audio here")
+    out = tmp_path / "o.mp4"
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--audio", str(audio)])
+    one_error_line(r, audio)
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".o.")]  # no temp left
+
+
+def test_bad_device(small_seq, tmp_path):
+    r = runner.invoke(app, ["render", str(small_seq), "-o", str(tmp_path / "o.mp4"),
+                            "--device", "tpu"])
+    one_error_line(r, "--device")
+
+
+@pytest.mark.slow
+def test_demo_renders_showcase(tmp_path):
+    out = tmp_path / "demo"
+    r = runner.invoke(app, ["demo", "-o", str(out), "-q"])
+    assert r.exit_code == 0, r.output
+    assert (out / "face_model_showcase.mp4").stat().st_size > 10000
+    seq = MeshSequence.load(out / "face_model_showcase.npz")
+    assert seq.coefficients is not None and seq.num_frames > 100
+    r = runner.invoke(app, ["demo", "-o", str(out)])
+    one_error_line(r, out / "face_model_showcase.npz")
+
+
+def test_installed_entry_point():
+    exe = shutil.which("stylespeaker", path=str(Path(sys.executable).parent))
+    assert exe, "the console script is not installed next to the interpreter"
+    r = subprocess.run([exe, "--help"], capture_output=True, text=True, check=False)
+    assert r.returncode == 0 and "render" in r.stdout
+    r = subprocess.run([exe, "render", "/nonexistent.npz", "-o", "/tmp/x_never.mp4"],
+                       capture_output=True, text=True, check=False)
+    assert r.returncode == 1
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()]
+    assert r.stderr.startswith("error: /nonexistent.npz: ")
