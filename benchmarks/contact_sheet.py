@@ -2,7 +2,8 @@
 
 Rendered with the project's renderer, smooth shaded, slightly turned (yaw 20°) so that depth
 changes (pucker, funnel, jawForward, cheekPuff) are visible, and tinted by displacement
-magnitude (skin colour at rest, orange-red at 6 mm or more) so that small shapes show too. Also reports, per shape, the
+magnitude (skin colour at rest, orange-red at 6 mm or more) so that small shapes show too.
+Also reports, per shape, the
 largest displacement and the worst triangle (normal cosine and area ratio vs the template).
 
     .venv/bin/python benchmarks/contact_sheet.py   # writes docs/images/blendshapes.png
