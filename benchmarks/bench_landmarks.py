@@ -22,6 +22,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
 from stylespeaker.reconstruction.landmarks import FaceLandmarker, detect_landmarks
 from stylespeaker.reconstruction.video import iter_frames, read_video
 

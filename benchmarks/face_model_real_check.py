@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.landmarks import detect_landmarks
 from stylespeaker.reconstruction.rig_fit import (

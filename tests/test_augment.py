@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from stylespeaker.model.corpus import augment as aug
 
 SR = 16000

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from stylespeaker.reconstruction import face_model as fmod
 from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
 

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import skimage.data
+
 from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.landmarks import (
     N_LANDMARKS,

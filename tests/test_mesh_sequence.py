@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.mesh_sequence import (
     MeshSequence,

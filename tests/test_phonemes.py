@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 import pytest
+
 from stylespeaker.model.corpus import phonemes as ph
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "phonemes.md"

@@ -6,6 +6,7 @@ import numpy as np
 import torch
 from scipy.optimize import lsq_linear
 from scipy.spatial.transform import Rotation
+
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.rig_fit import (
     apply_similarity,

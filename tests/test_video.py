@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
 from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.video import (
     VideoReader,
