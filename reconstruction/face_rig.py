@@ -399,7 +399,9 @@ def identity_basis(v: np.ndarray, faces: np.ndarray, mirror: np.ndarray, an: Ana
         "face_width": (c * np.array([1.0, 0, 0]), 0.05),
         "face_height": (c * np.array([0, 1.0, 0]), 0.05),
         "face_depth": (c * np.array([0, 0, 1.0]), 0.06),
-        "lower_face_length": (jaw_w[:, None] * np.array([0, -1.0, 0.2]) * 0.01, 0.3),
+        # the chin lengthens below the lips; the lips themselves stay closed at rest
+        "lower_face_length": ((jaw_w * G.smoothstep(author.geo(an.lips) / (25 * MM)))[:, None]
+                              * np.array([0, -1.0, 0.2]) * 0.01, 0.3),
         "jaw_width": ((jaw_w * v[:, 0])[:, None] * np.array([1.0, 0, 0]), 0.07),
         "nose_length": (nose_w[:, None] * np.array([0, -0.3, 1.0]) * 0.01, 0.06),
         "nose_width": ((nose_w * v[:, 0])[:, None] * np.array([1.0, 0, 0]), 0.07),
