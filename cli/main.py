@@ -125,6 +125,44 @@ def resolve_device(device: str) -> str:
     return d
 
 
+@app.command(epilog="Example:\n\n  stylespeaker reconstruct talk.mp4 -o talk.npz --report talk.json")
+@cli_errors
+def reconstruct(
+    video: Annotated[Path, typer.Argument(help="A video of one talking face (mp4, avi, mpg, "
+                                          "mov, webm); its audio is ignored.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The MeshSequence .npz.")],
+    fps: Annotated[float, typer.Option("--fps", help="Output frame rate.")] = 30.0,
+    report: Annotated[Path | None, typer.Option("--report", help="Also write a JSON report "
+                                                "(detection, gaps, reprojection RMSE).")] = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Video → per-frame 3D face mesh in the canonical head frame (MediaPipe landmarks + a
+    fit of the face model: head pose removed, one metric scale, the speaker's neutral face and
+    per-frame rig weights), resampled to --fps from the container's timestamps."""
+    from stylespeaker.reconstruction.reconstruct import reconstruct_to_file
+
+    if not fps > 0 or fps > 1000:
+        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+    if output.suffix.lower() != ".npz":
+        raise InputError(output, "the output must be a .npz file")
+    with _progress(quiet, "reconstructing") as cb:
+        seq, rep = reconstruct_to_file(
+            video, output, fps=fps, report_path=report, force=force,
+            device=resolve_device(device),
+            progress=(lambda stage, done, total: cb(done, total)) if cb else None)
+    if not quiet:
+        rmse = rep.get("reprojection_rmse_px", {})
+        med = rmse.get("median") if isinstance(rmse, dict) else None
+        msg = f"wrote {output}: {seq.num_frames} frames at {seq.fps:g} fps"
+        if med is not None:
+            msg += f", median reprojection RMSE {med:.2f} px"
+        typer.echo(msg)
+        for w in rep.get("warnings", []):
+            typer.echo(f"warning: {w}", err=True)
+
+
 @app.command(epilog="Example:\n\n  stylespeaker render talk.npz -o talk.mp4 --audio talk.wav")
 @cli_errors
 def render(

@@ -168,3 +168,29 @@ def test_installed_entry_point():
     assert r.returncode == 1
     assert r.stderr.strip().splitlines() == [r.stderr.strip()]
     assert r.stderr.startswith("error: /nonexistent.npz: ")
+
+
+@pytest.mark.real
+def test_reconstruct_real_clip(real_dir, tmp_path):
+    clip = real_dir / "video" / "grid_swwp2s.mpg"
+    out, rep = tmp_path / "r.npz", tmp_path / "r.json"
+    r = runner.invoke(app, ["reconstruct", str(clip), "-o", str(out), "--report", str(rep),
+                            "--fps", "25", "-q"])
+    assert r.exit_code == 0, r.output
+    seq = MeshSequence.load(out)
+    assert seq.fps == 25 and seq.num_frames >= 74 and seq.pose is not None
+    report = __import__("json").loads(rep.read_text())
+    assert report["detection_rate"] == 1.0
+
+
+def test_reconstruct_errors(tmp_path):
+    missing = tmp_path / "none.mp4"
+    one_error_line(runner.invoke(app, ["reconstruct", str(missing), "-o",
+                                       str(tmp_path / "o.npz")]), missing)
+    text = tmp_path / "text.mp4"
+    text.write_text("hello")
+    one_error_line(runner.invoke(app, ["reconstruct", str(text), "-o",
+                                       str(tmp_path / "o.npz")]), text)
+    assert not (tmp_path / "o.npz").exists()
+    one_error_line(runner.invoke(app, ["reconstruct", str(text), "-o", str(tmp_path / "o.npz"),
+                                       "--fps", "0"]), "--fps")
