@@ -125,7 +125,8 @@ def resolve_device(device: str) -> str:
     return d
 
 
-@app.command(epilog="Example:\n\n  stylespeaker reconstruct talk.mp4 -o talk.npz --report talk.json")
+@app.command(epilog="Example:\n\n  stylespeaker reconstruct talk.mp4 -o talk.npz "
+                    "--report talk.json")
 @cli_errors
 def reconstruct(
     video: Annotated[Path, typer.Argument(help="A video of one talking face (mp4, avi, mpg, "
