@@ -6,7 +6,8 @@ magnitude (skin colour at rest, orange-red at 6 mm or more) so that small shapes
 Also reports, per shape, the
 largest displacement and the worst triangle (normal cosine and area ratio vs the template).
 
-    .venv/bin/python benchmarks/contact_sheet.py   # writes docs/images/blendshapes.png
+    .venv/bin/python benchmarks/contact_sheet.py   # writes docs/images/blendshapes.png,
+                                                   # docs/images/showcase_frames.png
                                                    # and docs/benchmarks/blendshapes.md
 """
 
@@ -19,8 +20,9 @@ import cv2
 import numpy as np
 import torch
 
-from stylespeaker.reconstruction.face_model import load_face_model
+from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
 from stylespeaker.reconstruction.render import frame_camera, render_frames
+from stylespeaker.reconstruction.showcase import showcase_sequence
 
 ROOT = Path(__file__).resolve().parents[1]
 TILE = 200
@@ -71,6 +73,20 @@ def main() -> None:
     (ROOT / "docs" / "benchmarks").mkdir(parents=True, exist_ok=True)
     (ROOT / "docs" / "benchmarks" / "blendshapes.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out} ({len(names)} tiles)")
+    showcase_strip(fm)
+
+
+def showcase_strip(fm) -> None:
+    """Eight frames of the demo's showcase (textured, head turning), as rendered in the mp4."""
+    seq, poses = showcase_sequence()
+    idx = np.linspace(0, seq.num_frames - 1, 10).round().astype(int)[1:-1]
+    cam = frame_camera(seq.vertices, poses=poses, size=256)
+    imgs = render_frames(seq.vertices[idx], fm.faces, camera=cam, poses=poses[idx], size=256,
+                         uv=fm.arrays.uv, texture=astronaut_texture()).numpy()
+    strip = np.concatenate(list(imgs), axis=1)
+    out = ROOT / "docs" / "images" / "showcase_frames.png"
+    cv2.imwrite(str(out), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+    print(f"wrote {out}")
 
 
 if __name__ == "__main__":
