@@ -104,3 +104,15 @@ def test_bad_input() -> None:
         tts.synthesize("   \n")
     with pytest.raises(InputError, match="pitch"):
         tts.synthesize(TEXT, tts.VoiceParams(pitch=150))
+
+
+def test_female_variant_is_reproducible_across_seconds():
+    """espeak seeds its noise generator from the clock; synthesize(seed=) pins it."""
+    import time
+
+    pytest.importorskip("espeakng_loader")
+    p = tts.VoiceParams(voice="en-us", variant="f3")
+    a = tts.synthesize("Peter picked a peck of pickled peppers.", p, seed=5).audio
+    time.sleep(1.1)
+    b = tts.synthesize("Peter picked a peck of pickled peppers.", p, seed=5).audio
+    assert np.array_equal(a, b)

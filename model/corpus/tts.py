@@ -202,6 +202,13 @@ class _Engine:
             p.name for p in (self.data_path / "voices" / "!v").iterdir() if p.is_file()
         )
 
+    def seed(self, seed: int) -> None:
+        """Seed the noise generator (after :meth:`reload`); a no-op on builds without it."""
+        fn = getattr(self.lib, "espeak_ng_SetRandSeed", None)
+        if fn is not None:
+            fn.argtypes, fn.restype = [ctypes.c_long], None
+            fn(int(seed))
+
     def reload(self) -> None:
         """Load a fresh copy of libespeak-ng (clean C state) and initialise it."""
         if self.lib is not None:
@@ -357,13 +364,16 @@ def _check_range(name: str, value: int, lo: int, hi: int) -> int:
 
 
 def synthesize(text: str, params: VoiceParams | None = None,
-               sample_rate: int = SAMPLE_RATE) -> Utterance:
+               sample_rate: int = SAMPLE_RATE, seed: int = 0) -> Utterance:
     """Speak ``text`` with espeak-ng and return audio with phoneme and word timings.
 
     Args:
         text: one or more English sentences (UTF-8; no SSML).
         params: voice and prosody; default ``VoiceParams()`` (en-us, 175 wpm).
         sample_rate: output rate in Hz; 16000 (resampled 320/441 from espeak's 22050) or 22050.
+        seed: seed of espeak's noise generator (used by breathy/female variants). espeak-ng
+            seeds it from the clock at every initialisation, so without this the same input
+            would not give the same audio from one second to the next.
 
     Returns:
         :class:`Utterance` with float32 mono audio and contiguous phone segments covering the
@@ -384,6 +394,7 @@ def synthesize(text: str, params: VoiceParams | None = None,
         eng = _engine()
         name = _resolve_voice(eng, params)
         eng.reload()  # fresh C state: identical input gives identical output
+        eng.seed(seed)
         if not eng.set_voice(name):
             raise InputError(params.voice, "unknown voice; see list_voices() for espeak's voices")
         # selecting a voice resets prosody, so set it after the voice, every call
