@@ -13,7 +13,8 @@ from ``text.sentences(n, seed=seed * 1_000_003 + speaker)``; espeak is reloaded 
 (``tts.py``), the vertices are computed in float64 and rounded to float32, and wavs are written
 as PCM-16. espeak's own noise generator (breathiness of the female variants) is seeded per
 utterance (``tts.synthesize(..., seed=)``, a seed drawn from the utterance's generator). The
-same arguments therefore give byte-identical ``.npy``, ``.wav`` and ``metadata.json`` files on the same software stack.
+same arguments therefore give byte-identical ``.npy``, ``.wav`` and ``metadata.json`` files
+on the same software stack.
 Single process: the default corpus takes well under the 10-minute bar on 2 cores
 (``docs/benchmarks/corpus.md``), so no pool is needed.
 """
