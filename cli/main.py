@@ -224,6 +224,74 @@ def demo(
             typer.echo(f"{kind}: {p}")
 
 
+corpus_app = typer.Typer(help="Build training corpora (synthetic, or from talking videos).",
+                         no_args_is_help=True)
+app.add_typer(corpus_app, name="corpus")
+
+
+@corpus_app.command("synth", epilog="Examples:\n\n  stylespeaker corpus synth data/synth\n\n"
+                    "  stylespeaker corpus synth data/tiny --small --seed 3")
+@cli_errors
+def corpus_synth(
+    outdir: Annotated[Path, typer.Argument(help="Output folder (FaceFormer layout + "
+                                           "metadata.json).")],
+    speakers: Annotated[int, typer.Option("--speakers", help="Seen speakers (train/val/"
+                                          "Test-A).")] = 36,
+    unseen: Annotated[int, typer.Option("--unseen", help="Unseen speakers (Test-B).")] = 8,
+    sentences: Annotated[int, typer.Option("--sentences", help="Sentences per speaker.")] = 40,
+    seed: Annotated[int, typer.Option("--seed", help="Random seed (same seed, same "
+                                      "bytes).")] = 0,
+    small: Annotated[bool, typer.Option("--small", help="A tiny corpus for tests (4 + 2 "
+                                        "speakers x 6 sentences).")] = False,
+    fps: Annotated[float, typer.Option("--fps", help="Motion frame rate.")] = 30.0,
+    augment: Annotated[bool, typer.Option("--augment", help="Degrade the audio (noise, "
+                                          "reverb, band-limit, codec, gain).")] = False,
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Generate the synthetic talking-face corpus: espeak-ng speech with phoneme timings,
+    articulated rig motion, per-speaker styles and per-utterance speech conditions."""
+    from stylespeaker.model.corpus.synth import synth_corpus
+
+    for name, val in (("--speakers", speakers), ("--unseen", unseen), ("--sentences", sentences)):
+        if val < 0 or (name != "--unseen" and val == 0):
+            raise InputError(name, f"must be positive, got {val}")
+    if not 0 < fps <= 1000:
+        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+    with _progress(quiet, "synthesising") as cb:
+        out = synth_corpus(outdir, speakers=speakers, unseen=unseen, sentences=sentences,
+                           seed=seed, small=small, fps=fps, augment=augment, force=force,
+                           progress=(lambda stage, d, t: cb(d, t)) if cb else None)
+    if not quiet:
+        typer.echo(f"wrote {out}")
+
+
+@corpus_app.command("from-videos", epilog="Example:\n\n  stylespeaker corpus from-videos "
+                    "videos/ data/from_videos   # videos/<speaker>/<clip>.mp4")
+@cli_errors
+def corpus_from_videos_cmd(
+    video_dir: Annotated[Path, typer.Argument(help="VIDEO_DIR/<speaker>/<clip>.<ext>; an "
+                                              "optional unseen.txt lists Test-B speakers.")],
+    outdir: Annotated[Path, typer.Argument(help="Output folder.")],
+    fps: Annotated[float, typer.Option("--fps", help="Motion frame rate.")] = 30.0,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Build a corpus from talking videos (front end → meshes, audio extracted), the way
+    3D-MEAD was made."""
+    from stylespeaker.model.corpus.from_videos import corpus_from_videos
+
+    if not 0 < fps <= 1000:
+        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+    with _progress(quiet, "reconstructing clips") as cb:
+        out = corpus_from_videos(video_dir, outdir, fps=fps, force=force,
+                                 device=resolve_device(device),
+                                 progress=(lambda stage, d, t: cb(d, t)) if cb else None)
+    if not quiet:
+        typer.echo(f"wrote {out}")
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

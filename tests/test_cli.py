@@ -194,3 +194,23 @@ def test_reconstruct_errors(tmp_path):
     assert not (tmp_path / "o.npz").exists()
     one_error_line(runner.invoke(app, ["reconstruct", str(text), "-o", str(tmp_path / "o.npz"),
                                        "--fps", "0"]), "--fps")
+
+
+def test_corpus_synth_small(tmp_path):
+    pytest.importorskip("espeakng_loader")
+    out = tmp_path / "corpus"
+    r = runner.invoke(app, ["corpus", "synth", str(out), "--small", "--seed", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    meta = __import__("json").loads((out / "metadata.json").read_text())
+    assert meta["splits"]["test-b"]
+    assert len(list((out / "vertices_npy").glob("*.npy"))) == len(list((out / "wav").glob("*")))
+    one_error_line(runner.invoke(app, ["corpus", "synth", str(out), "--small"]), out)
+    one_error_line(runner.invoke(app, ["corpus", "synth", str(tmp_path / "x"),
+                                       "--speakers", "0"]), "--speakers")
+
+
+def test_corpus_from_videos_errors(tmp_path):
+    missing = tmp_path / "videos"
+    one_error_line(runner.invoke(app, ["corpus", "from-videos", str(missing),
+                                       str(tmp_path / "o")]), missing)
+    assert not (tmp_path / "o").exists()
