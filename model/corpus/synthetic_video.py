@@ -1,0 +1,565 @@
+"""Synthetic talking-face videos of the face model with known ground truth.
+
+A textured face-model speaker (an identity drawn from the model's identity basis) says a TTS
+sentence: rig curves from :func:`~stylespeaker.model.corpus.articulation.articulate` on the
+TTS phoneme timings (jaw, lips, bilabial closures, blinks, brow raises), a smooth head motion
+(yaw turns to ±``max_yaw_deg``, pitch, roll, translation and a scale change), one random light
+per clip. Rendered with :mod:`.render` (orthographic camera = the front end's weak-perspective
+model) into an H.264 mp4 with the TTS audio. Used by the closed-loop benchmark
+(``benchmarks/bench_closed_loop.py``) and reusable by demos and corpora.
+
+The face model is an open mask with holes at the eyes and the mouth. So that a face detector
+sees a face, the holes are capped (:func:`hole_caps`): each eye by a fan to a point 2 mm
+behind the eye opening's centre, textured from the same photo (its uv = the mean of the
+eyelid-loop uvs: the photo's own eye shows through); the mouth by a fan to a point 10 mm
+behind, in a dark red "mouth interior" colour from a stripe appended to the texture. The
+caps follow the eyelids and lips in every frame (they are built from the posed mesh's own
+loop vertices), so blinks and mouth opening stay visible. Outside the face: a flat
+background colour.
+
+Ground truth convention (the same as :mod:`.fitting` / ``MeshSequence.pose``): canonical
+metres → image pixels, ``q = P[:3, :3] p + P[:3, 3]`` with ``P[:3, :3] = k · D · σ_t · R_t``,
+``D = diag(1, −1, −1)`` (canonical → image axes), ``k`` the camera's pixels per metre,
+``σ_t`` the head's scale factor and ``R_t`` the head rotation in the canonical frame.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ...reconstruction.face_model import FaceModel, astronaut_texture, load_face_model
+from ...reconstruction.render import Light, OrthographicCamera, random_light, render_sequence
+
+__all__ = [
+    "HeadMotion", "HoleCaps", "SyntheticClip", "head_motion", "hole_caps", "render_clip",
+    "compare_reconstruction", "rotation_xyz", "speech_curves",
+]
+
+#: RGB (0..1) of the mouth interior cap.
+MOUTH_INTERIOR: tuple[float, float, float] = (0.22, 0.07, 0.07)
+_STRIPE = 16  # rows of the texture stripe holding the mouth-interior colour
+CANONICAL_TO_IMAGE = np.diag([1.0, -1.0, -1.0])
+
+
+# --------------------------------------------------------------------------------------------
+# head motion
+# --------------------------------------------------------------------------------------------
+def rotation_xyz(pitch: np.ndarray, yaw: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) head rotations ``R = R_z(roll) · R_x(pitch) · R_y(yaw)`` (radians).
+
+    Canonical frame (x right, y up, z toward the viewer): positive yaw turns the face toward
+    +x (the viewer's right), positive pitch tips the chin toward the viewer, positive roll
+    turns the face counter-clockwise as seen by the viewer (right-handed rotations).
+    """
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    T = len(yaw)
+    o, z = np.ones(T), np.zeros(T)
+    Ry = np.stack([np.stack([cy, z, sy], -1), np.stack([z, o, z], -1),
+                   np.stack([-sy, z, cy], -1)], -2)
+    Rx = np.stack([np.stack([o, z, z], -1), np.stack([z, cp, -sp], -1),
+                   np.stack([z, sp, cp], -1)], -2)
+    Rz = np.stack([np.stack([cr, -sr, z], -1), np.stack([sr, cr, z], -1),
+                   np.stack([z, z, o], -1)], -2)
+    return Rz @ Rx @ Ry
+
+
+@dataclass(frozen=True)
+class HeadMotion:
+    """Per-frame rigid head motion plus a scale factor, in the canonical frame.
+
+    Attributes:
+        rotation: (T, 3, 3) float64 head rotation R_t (about the head-frame origin, between
+            the eyes).
+        translation: (T, 3) float64 metres.
+        scale: (T,) float64 head scale factor σ_t (1 = the camera's nominal size; models the
+            head moving toward / away from a weak-perspective camera).
+        yaw_deg, pitch_deg, roll_deg: (T,) the Euler angles used.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    scale: np.ndarray
+    yaw_deg: np.ndarray
+    pitch_deg: np.ndarray
+    roll_deg: np.ndarray
+
+    def render_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(σ_t R_t, t_t)`` for :func:`~.render.apply_poses` (the scale folded into R)."""
+        return self.scale[:, None, None] * self.rotation, self.translation
+
+
+def _slow(rng: np.random.Generator, t: np.ndarray, period_s: tuple[float, float]) -> np.ndarray:
+    """A smooth curve in [-1, 1]: two sinusoids with random periods and phases."""
+    out = np.zeros_like(t)
+    for w in (0.7, 0.3):
+        p = rng.uniform(*period_s)
+        out += w * np.sin(2 * np.pi * t / p + rng.uniform(0, 2 * np.pi))
+    return out
+
+
+def head_motion(num_frames: int, fps: float, rng: np.random.Generator | int | None = None, *,
+                max_yaw_deg: float = 30.0, max_pitch_deg: float = 10.0,
+                max_roll_deg: float = 6.0, translation_m: float = 0.01,
+                scale_change: float = 0.05) -> HeadMotion:
+    """A smooth head motion that turns to both ±``max_yaw_deg`` within the clip.
+
+    Yaw follows ``max_yaw · sin(2π t / P + φ)`` with the period P ≤ the clip length, so the
+    turn reaches both extremes (up to the phase); pitch and roll are slow random sinusoids
+    bounded by their maxima; the translation moves up to ``translation_m`` per axis (x, y;
+    z is invisible to an orthographic camera) and the scale drifts by up to ±``scale_change``.
+    """
+    g = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    t = np.arange(num_frames) / fps
+    dur = max(num_frames / fps, 1e-6)
+    period = g.uniform(0.6, 1.0) * dur
+    yaw = max_yaw_deg * np.sin(2 * np.pi * t / period + g.uniform(0, 2 * np.pi))
+    pitch = max_pitch_deg * _slow(g, t, (1.5, 4.0))
+    roll = max_roll_deg * _slow(g, t, (2.0, 5.0))
+    trans = np.zeros((num_frames, 3))
+    trans[:, 0] = translation_m * _slow(g, t, (2.0, 5.0))
+    trans[:, 1] = translation_m * _slow(g, t, (2.0, 5.0))
+    scale = 1.0 + scale_change * _slow(g, t, (3.0, 6.0))
+    R = rotation_xyz(np.radians(pitch), np.radians(yaw), np.radians(roll))
+    return HeadMotion(R, trans, scale, yaw, pitch, roll)
+
+
+# --------------------------------------------------------------------------------------------
+# expression curves
+# --------------------------------------------------------------------------------------------
+def speech_curves(rng: np.random.Generator, duration_s: float, fps: float,
+                  fm: FaceModel, *, text: str | None = None, seed: int = 0,
+                  ) -> tuple[np.ndarray, np.ndarray, Any, Any, str]:
+    """Rig curves of a random speaker saying a TTS sentence.
+
+    Returns:
+        coefficients (T, K) float32, identity (J,) float64 (the style's identity, drawn like
+        :meth:`FaceModel.sample_identity`: N(0, std²) clipped at 2.5 σ), the style, the
+        utterance (audio + phonemes; ``None`` phonemes → silence) and the text spoken.
+    """
+    from .articulation import articulate, frame_count
+    from .styles import sample_condition, sample_style
+    from .text import sentences
+    from .tts import VoiceParams, synthesize
+
+    style = sample_style(rng, fm.arrays.identity_std)
+    condition = sample_condition(rng)
+    if text is None:
+        text = " ".join(sentences(3, seed=seed, min_words=8, max_words=14))
+    rate = int(rng.integers(150, 200))
+    utt = synthesize(text, VoiceParams(rate_wpm=rate))
+    phones = [p for p in utt.phonemes if p.start_s < duration_s]
+    coeffs = articulate(phones, style, condition, fps=fps, duration_s=duration_s, rng=rng,
+                        face_model_shape_names=fm.shape_names, face_model=fm)
+    T = frame_count(duration_s, fps)
+    return coeffs[:T], np.asarray(style.identity, np.float64), style, utt, text
+
+
+# --------------------------------------------------------------------------------------------
+# hole caps
+# --------------------------------------------------------------------------------------------
+def _boundary_loops(faces: np.ndarray) -> list[list[int]]:
+    """Ordered vertex loops of the mesh boundary (edges used by one triangle)."""
+    count: Counter[tuple[int, int]] = Counter()
+    for tri in faces.astype(np.int64):
+        for i in range(3):
+            u, v = int(tri[i]), int(tri[(i + 1) % 3])
+            count[(min(u, v), max(u, v))] += 1
+    adj: defaultdict[int, list[int]] = defaultdict(list)
+    for (u, v), c in count.items():
+        if c == 1:
+            adj[u].append(v)
+            adj[v].append(u)
+    seen: set[int] = set()
+    loops: list[list[int]] = []
+    for s in sorted(adj):
+        if s in seen:
+            continue
+        loop, prev, cur = [s], -1, s
+        seen.add(s)
+        while True:
+            nxt = [x for x in adj[cur] if x != prev and x not in seen]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            loop.append(cur)
+            seen.add(cur)
+        loops.append(loop)
+    return loops
+
+
+@dataclass(frozen=True)
+class HoleCaps:
+    """Extra geometry that closes the eye and mouth openings (see the module docstring).
+
+    Attributes:
+        loops: vertex loops of the holes (mouth first, then the eyes).
+        depth_m: how far behind each opening its cap's centre sits (metres).
+        faces: (F, 3) int64 triangles of the mesh *with* caps: the model's triangles, then
+            the caps' (cap vertices are appended after the V model vertices: per loop, a copy
+            of the loop vertices followed by its centre).
+        uv: (V + extra, 2) texture coordinates into :attr:`texture`.
+        texture: (H + stripe, W, 3) uint8: the face texture with a mouth-interior stripe.
+        outline: the face outline loop the skirt hangs from (empty: no skirt).
+        skirt: (rings, len(outline), 3) offsets (head frame, metres) of the skirt rings'
+            vertices from their outline vertex; their vertices follow the caps'.
+    """
+
+    loops: tuple[tuple[int, ...], ...]
+    depth_m: tuple[float, ...]
+    faces: np.ndarray
+    uv: np.ndarray
+    texture: np.ndarray
+    outline: tuple[int, ...] = ()
+    skirt: np.ndarray | None = None
+
+    def extend(self, vertices: np.ndarray) -> np.ndarray:
+        """(T, V, 3) canonical vertices → (T, V + extra, 3) with the cap vertices.
+
+        Each cap's centre is the loop's mean pushed back by its depth along −z of the head
+        frame (before the pose, so it stays behind the opening when the head turns).
+        """
+        parts = [vertices]
+        for loop, d in zip(self.loops, self.depth_m, strict=True):
+            ring = vertices[:, list(loop)]
+            centre = ring.mean(1, keepdims=True).copy()
+            centre[..., 2] -= d
+            parts += [ring, centre]
+        if self.skirt is not None and self.outline:
+            edge = vertices[:, list(self.outline)]
+            parts += [edge + off for off in self.skirt]
+        return np.concatenate(parts, 1)
+
+
+def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: float = 0.002,
+              mouth_depth_m: float = 0.010,
+              mouth_color: tuple[float, float, float] = MOUTH_INTERIOR,
+              skirt_m: tuple[float, ...] = (0.02, 0.045),
+              skirt_back_m: tuple[float, ...] = (0.012, 0.035)) -> HoleCaps:
+    """Caps for the eye and mouth holes of ``fm`` (found as boundary loops: the longest loop
+    is the face outline; the one containing vertex 13 is the mouth), and a *skirt* around the
+    outline.
+
+    The skirt: rings of vertices ``skirt_m`` further out from the outline (radially in the
+    x-y plane, from the outline's centre) and ``skirt_back_m`` further back in z, textured
+    with the photo beyond the face (uv = the outline's uv plus the offset through the
+    least-squares affine map template x, y → uv), so the face does not end at a hard edge on
+    the background: the photo's hair, ears and neck surround it as on a real head. Empty
+    ``skirt_m`` = no skirt.
+    """
+    tex = astronaut_texture() if texture is None else np.asarray(texture)
+    H = tex.shape[0]
+    stripe = np.empty((_STRIPE, tex.shape[1], 3), np.uint8)
+    stripe[:] = np.round(np.asarray(mouth_color) * 255).astype(np.uint8)
+    atlas = np.concatenate([tex[..., :3], stripe], 0)
+    Ht = atlas.shape[0]
+    uv0 = fm.arrays.uv.astype(np.float64)
+    uv = uv0.copy()
+    uv[:, 1] = 1.0 - (1.0 - uv0[:, 1]) * H / Ht  # the photo keeps its rows at the top
+    dark = np.array([0.5, 1.0 - (H + _STRIPE / 2) / Ht])
+
+    loops = _boundary_loops(fm.arrays.faces)
+    outline = max(loops, key=len)
+    holes = [lp for lp in loops if lp is not outline]
+    mouth = [lp for lp in holes if 13 in lp]
+    if len(mouth) != 1:
+        raise ValueError("face model: no mouth opening containing vertex 13")
+    ordered = mouth + [lp for lp in holes if 13 not in lp]
+    faces = [np.asarray(fm.arrays.faces, np.int64)]
+    uvs = [uv]
+    depths: list[float] = []
+    n = uv.shape[0]
+    for i, loop in enumerate(ordered):
+        L = len(loop)
+        ring = np.arange(n, n + L)
+        centre = n + L
+        faces.append(np.stack([ring, np.roll(ring, -1), np.full(L, centre)], 1))
+        if i == 0:
+            uvs.append(np.tile(dark, (L + 1, 1)))
+            depths.append(mouth_depth_m)
+        else:
+            ring_uv = uv[loop]
+            uvs.append(np.concatenate([ring_uv, ring_uv.mean(0, keepdims=True)], 0))
+            depths.append(eye_depth_m)
+        n += L + 1
+    skirt = None
+    if skirt_m:
+        tm = fm.arrays.template.astype(np.float64)
+        X = np.c_[tm[:, :2], np.ones(len(tm))]
+        affine = np.linalg.lstsq(X, uv, rcond=None)[0][:2]  # (2, 2): metres → uv
+        edge = tm[outline]
+        radial = edge[:, :2] - edge[:, :2].mean(0)
+        radial /= np.linalg.norm(radial, axis=1, keepdims=True).clip(1e-9)
+        offs = []
+        prev = np.asarray(outline)
+        for w, back in zip(skirt_m, skirt_back_m, strict=True):
+            off = np.zeros((len(outline), 3))
+            off[:, :2] = w * radial
+            off[:, 2] = -back
+            offs.append(off)
+            ring = np.arange(n, n + len(outline))
+            a, b = prev, np.roll(prev, -1)
+            c, d = ring, np.roll(ring, -1)
+            faces.append(np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]))
+            uvs.append(np.clip(uv[outline] + off[:, :2] @ affine, 0.0, 1.0))
+            prev = ring
+            n += len(outline)
+        skirt = np.stack(offs)
+    return HoleCaps(tuple(tuple(lp) for lp in ordered), tuple(depths), np.concatenate(faces),
+                    np.concatenate(uvs).astype(np.float32), atlas,
+                    tuple(outline) if skirt is not None else (), skirt)
+
+
+# --------------------------------------------------------------------------------------------
+# the clip
+# --------------------------------------------------------------------------------------------
+@dataclass
+class SyntheticClip:
+    """A rendered clip and its ground truth (numpy; canonical metres unless stated).
+
+    Attributes:
+        video: the mp4 written.
+        fps, size: frame rate and (width, height) px.
+        vertices: (T, V, 3) float32 true face (template + rig), head pose removed.
+        template: (V, 3) float32 the speaker's neutral face (model template + identity).
+        coefficients: (T, K) float32 true rig weights.
+        identity: (J,) identity coefficients.
+        motion: the :class:`HeadMotion`.
+        pose: (T, 4, 4) float64 canonical metres → image pixels (see the module docstring),
+            the convention of ``MeshSequence.pose`` from the front end.
+        px_per_m: the camera's pixels per metre k (at head scale 1).
+        light: the clip's light; background: its RGB.
+        text: what was said; audio: (samples, sample_rate).
+        meta: seed and settings.
+    """
+
+    video: Path
+    fps: float
+    size: tuple[int, int]
+    vertices: np.ndarray
+    template: np.ndarray
+    coefficients: np.ndarray
+    identity: np.ndarray
+    motion: HeadMotion
+    pose: np.ndarray
+    px_per_m: float
+    light: Light
+    background: tuple[float, float, float]
+    text: str
+    audio: tuple[np.ndarray, int]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.vertices.shape[0])
+
+
+def _image_pose(motion: HeadMotion, camera: OrthographicCamera,
+                size: tuple[int, int]) -> tuple[np.ndarray, float]:
+    """Canonical metres → pixels for the orthographic camera (x = W/2 + (p_x − c_x) k,
+    y = H/2 − (p_y − c_y) k, depth −(p_z − c_z) k): returns (T, 4, 4) and k."""
+    W, H = size
+    k = (H / 2.0) / camera.half_height
+    c = np.asarray(camera.center, np.float64)
+    T = motion.rotation.shape[0]
+    P = np.tile(np.eye(4), (T, 1, 1))
+    P[:, :3, :3] = k * CANONICAL_TO_IMAGE @ (motion.scale[:, None, None] * motion.rotation)
+    P[:, :3, 3] = k * (motion.translation - c) @ CANONICAL_TO_IMAGE.T + [W / 2.0, H / 2.0, 0.0]
+    return P, k
+
+
+def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: float = 5.0,
+                fps: float = 30.0, size: tuple[int, int] = (360, 288),
+                max_yaw_deg: float = 30.0, max_pitch_deg: float = 10.0,
+                max_roll_deg: float = 6.0, translation_m: float = 0.01,
+                scale_change: float = 0.05, light_spread: float = 1.0,
+                face_height: float = 0.55, text: str | None = None,
+                fm: FaceModel | None = None, force: bool = False,
+                supersample: int = 2) -> SyntheticClip:
+    """Render one seeded synthetic talking-face clip and return its ground truth.
+
+    Args:
+        out_path: the .mp4 to write (with the TTS audio).
+        seed: everything random (identity, style, sentence, head motion, light) follows it.
+        duration_s, fps, size: clip length, frame rate, (width, height).
+        max_yaw_deg, max_pitch_deg, max_roll_deg, translation_m, scale_change: head motion
+            (see :func:`head_motion`).
+        light_spread: :func:`~.render.random_light` spread (0 = the default light).
+        face_height: the neutral face's height as a fraction of the image height.
+        text: the sentence (default: three random sentences from ``corpus.text``).
+        fm: the face model (default: :func:`load_face_model`, float32).
+        supersample: anti-aliasing factor of the renderer.
+    """
+    fm = fm if fm is not None else load_face_model()
+    rng = np.random.default_rng(seed)
+    coeffs, identity, style, utt, spoken = speech_curves(rng, duration_s, fps, fm, text=text,
+                                                         seed=seed)
+    T = coeffs.shape[0]
+    motion = head_motion(T, fps, rng, max_yaw_deg=max_yaw_deg, max_pitch_deg=max_pitch_deg,
+                         max_roll_deg=max_roll_deg, translation_m=translation_m,
+                         scale_change=scale_change)
+    light = random_light(rng, spread=light_spread)
+    grey = float(rng.uniform(0.25, 0.55))
+    tint = rng.uniform(-0.05, 0.05, 3)
+    background = tuple(float(np.clip(grey + x, 0, 1)) for x in tint)
+    with torch.no_grad():
+        ident = torch.as_tensor(identity, dtype=fm.template.dtype)
+        template = fm.neutral(ident).cpu().numpy()
+        verts = fm(torch.from_numpy(coeffs).to(fm.template.dtype), identity=ident).cpu().numpy()
+    caps = hole_caps(fm)
+    tm = fm.arrays.template
+    y_lo, y_hi = float(tm[:, 1].min()), float(tm[:, 1].max())
+    camera = OrthographicCamera(center=(0.0, (y_lo + y_hi) / 2.0, 0.0),
+                                half_height=(y_hi - y_lo) / face_height / 2.0)
+    audio = utt.audio[: int(round(duration_s * utt.sample_rate))]
+    if len(audio) < int(round(duration_s * utt.sample_rate)):
+        audio = np.pad(audio, (0, int(round(duration_s * utt.sample_rate)) - len(audio)))
+    video = render_sequence(caps.extend(verts), caps.faces, fps, out_path,
+                            audio=(audio.astype(np.float32), utt.sample_rate), uv=caps.uv,
+                            texture=caps.texture, camera=camera, light=light,
+                            poses=motion.render_poses(), size=size, force=force,
+                            background=background, supersample=supersample)
+    pose, k = _image_pose(motion, camera, size)
+    meta = {"seed": seed, "duration_s": duration_s, "max_yaw_deg": max_yaw_deg,
+            "max_pitch_deg": max_pitch_deg, "max_roll_deg": max_roll_deg,
+            "translation_m": translation_m, "scale_change": scale_change,
+            "light_spread": light_spread, "face_height": face_height,
+            "style": replace(style, identity=[]).to_dict()}
+    return SyntheticClip(video=Path(video), fps=fps, size=tuple(size), vertices=verts,
+                         template=template, coefficients=coeffs, identity=identity,
+                         motion=motion, pose=pose, px_per_m=k, light=light,
+                         background=background, text=spoken,
+                         audio=(audio.astype(np.float32), utt.sample_rate), meta=meta)
+
+
+
+# --------------------------------------------------------------------------------------------
+# comparison with a reconstruction
+# --------------------------------------------------------------------------------------------
+def _project_so3(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to a 3×3 matrix."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    return U @ np.diag([1.0, 1.0, d]) @ Vt
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angles (degrees) of (..., 3, 3)."""
+    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def _rel_rms(err: np.ndarray, ref: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(err ** 2)) / max(np.sqrt(np.mean(ref ** 2)), 1e-12))
+
+
+def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: np.ndarray,
+                           pose: np.ndarray, valid: np.ndarray | None = None,
+                           lips: np.ndarray | None = None,
+                           gap_vertices: tuple[int, int] = (13, 14),
+                           landmarks: np.ndarray | None = None) -> dict[str, Any]:
+    """Compare a reconstruction (``MeshSequence`` fields at the clip's frame rate, frame j at
+    j / fps) with the clip's truth, after aligning the conventions.
+
+    Alignment (both estimated from the poses, never from the lips):
+
+    - rotation offset O: the reconstruction's canonical frame may differ from the model's
+      by a constant rotation (its stable-point alignment of another speaker's face), so
+      R_rec ≈ R_true · O; O = the rotation nearest to the mean of R_trueᵀ R_rec over the
+      valid frames (chordal L2 mean). Rotation errors are reported raw and after removing O.
+    - scale: the reconstruction's metres are normalised to the model template's size (one
+      scale s_rec px/m per video); the truth's are k · σ_t px/m. The reconstructed motion is
+      brought to true metres by a = s_rec / (k · median σ) (``*_metric`` fields: a = 1).
+
+    Reconstructed motion in the truth's frame: ``a · (v_rec − τ_rec) · Oᵀ``.
+
+    Returns:
+        a dict: ``frames``, ``valid_frames``, ``rotation_error_deg`` (median / p95 / max after
+        the offset), ``rotation_error_raw_deg`` (no offset), ``rotation_offset_deg``,
+        ``scale_ratio`` (a), ``lip_motion_error`` (relative RMS, the bar's number),
+        ``lip_motion_error_metric`` (a = 1), ``lip_motion_error_centred`` (each vertex's mean
+        motion removed from both: the part a constant rest-face difference cannot explain),
+        ``lip_motion_rms_mm``, ``lip_gap_r`` (Pearson r of the vertical inner-lip gap) and
+        ``lip_gap_range_mm`` (true, reconstructed).
+
+        With ``landmarks`` (T, ≥V, 3) pixels (MediaPipe's, ``MeshSequence.landmarks``), the
+        diagnostic ceiling of any fit to them: ``truth_reprojection_rmse_px`` (the true mesh
+        through the true pose against the landmarks' x, y; median over frames), and the
+        landmarks mapped into the true canonical frame with the *true* pose (z shifted per
+        frame to the truth's on the stable points, MediaPipe z being relative):
+        ``landmark_lip_motion_error_centred`` (all axes), ``landmark_lip_motion_error_xy``
+        (x, y only; both centred like ``lip_motion_error_centred``) and ``landmark_lip_gap_r``.
+    """
+    from ...reconstruction.face_model import build_face_model_arrays
+
+    lips = build_face_model_arrays().regions["lips"] if lips is None else np.asarray(lips)
+    n = min(clip.num_frames, vertices.shape[0], pose.shape[0])
+    ok = np.ones(n, bool) if valid is None else np.asarray(valid[:n], bool)
+    P_true = clip.pose[:n]
+    sig = clip.motion.scale[:n]
+    R_true = P_true[:, :3, :3] / (clip.px_per_m * sig)[:, None, None]
+    A = np.asarray(pose[:n, :3, :3], np.float64)
+    s_rec = np.cbrt(np.linalg.det(A))
+    R_rec = A / s_rec[:, None, None]
+    rel = np.swapaxes(R_true, -1, -2) @ R_rec
+    off = _project_so3(rel[ok].mean(0))
+    err = _angle_deg(np.swapaxes(R_true @ off, -1, -2) @ R_rec)[ok]
+    raw = _angle_deg(rel)[ok]
+    a = float(np.median(s_rec[ok]) / (clip.px_per_m * np.median(sig[ok])))
+
+    true_m = (clip.vertices[:n, lips] - clip.template[lips]).astype(np.float64)[ok]
+    rec_m = ((vertices[:n, lips] - template[lips]).astype(np.float64) @ off.T)[ok]
+    centred_t = true_m - true_m.mean(0)
+    centred_r = a * (rec_m - rec_m.mean(0))
+    i, j = gap_vertices
+    gap_t = (clip.vertices[:n, i, 1] - clip.vertices[:n, j, 1]).astype(np.float64)[ok]
+    rec_v = vertices[:n].astype(np.float64) @ off.T
+    gap_r = a * (rec_v[:, i, 1] - rec_v[:, j, 1])[ok]
+    r = float(np.corrcoef(gap_t, gap_r)[0, 1]) if gap_t.std() > 0 and gap_r.std() > 0 \
+        else float("nan")
+
+    def stats(x: np.ndarray) -> dict[str, float]:
+        return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
+                "max": float(x.max())}
+
+    extra: dict[str, float] = {}
+    if landmarks is not None:
+        from ...reconstruction.face_model import build_face_model_arrays as _arrays
+
+        V = clip.vertices.shape[1]
+        L = np.asarray(landmarks[:n, :V], np.float64)
+        tv = clip.vertices[:n].astype(np.float64)
+        q = tv @ np.swapaxes(P_true[:, :3, :3], -1, -2) + P_true[:, None, :3, 3]
+        extra["truth_reprojection_rmse_px"] = float(np.median(
+            np.sqrt(((q[..., :2] - L[..., :2]) ** 2).sum(-1).mean(-1))[ok]))
+        x = np.einsum("tij,tvj->tvi", np.linalg.inv(P_true[:, :3, :3]),
+                      L - P_true[:, None, :3, 3])
+        st = _arrays().regions["stable"]
+        x[..., 2] += (tv[:, st, 2] - x[:, st, 2]).mean(1, keepdims=True)
+        ml = x[ok][:, lips] - x[ok][:, lips].mean(0)
+        extra["landmark_lip_motion_error_centred"] = _rel_rms(ml - centred_t, centred_t)
+        extra["landmark_lip_motion_error_xy"] = _rel_rms((ml - centred_t)[..., :2],
+                                                         centred_t[..., :2])
+        gl = (x[:, i, 1] - x[:, j, 1])[ok]
+        extra["landmark_lip_gap_r"] = float(np.corrcoef(gap_t, gl)[0, 1])
+    return {
+        **extra,
+        "frames": int(n), "valid_frames": int(ok.sum()),
+        "rotation_error_deg": stats(err), "rotation_error_raw_deg": stats(raw),
+        "rotation_offset_deg": float(_angle_deg(off)),
+        "scale_ratio": a,
+        "lip_motion_error": _rel_rms(a * rec_m - true_m, true_m),
+        "lip_motion_error_metric": _rel_rms(rec_m - true_m, true_m),
+        "lip_motion_error_centred": _rel_rms(centred_r - centred_t, centred_t),
+        "lip_motion_rms_mm": float(1000 * np.sqrt(np.mean(true_m ** 2))),
+        "lip_gap_r": r,
+        "lip_gap_range_mm": [float(1000 * np.ptp(gap_t)), float(1000 * np.ptp(gap_r))],
+    }
