@@ -1,0 +1,234 @@
+"""Configuration of the StyleSpeaker network (``docs/model.md``).
+
+    cfg = ModelConfig.from_dict(json.load(f))      # unknown keys → ConfigError
+    json.dump(cfg.to_dict(), f)
+
+Every field has a default so that a config file only names what it changes. The defaults are
+the small model meant for the shipped checkpoint (mel audio encoder, about 0.9 M parameters
+for V = 468); ``docs/model.md`` gives the reasons for each choice the paper leaves open.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from ..reconstruction.errors import InputError
+
+AUDIO_KINDS = ("mel", "wavlm")
+
+
+class ConfigError(InputError):
+    """A model config that cannot be used (unknown key, wrong type, bad value).
+
+    A subclass of :class:`InputError`, so the CLI prints it as one ``error:`` line.
+    """
+
+
+@dataclass
+class AudioEncoderConfig:
+    """Audio encoder: ``mel`` (built in, trained from scratch) or ``wavlm`` (transformers).
+
+    Attributes:
+        kind: ``"mel"`` or ``"wavlm"``.
+        sample_rate: Hz of the input waveform (16000 for both encoders).
+        n_fft: STFT size in samples (400 = 25 ms at 16 kHz).
+        hop_length: STFT hop in samples (160 = 10 ms → 100 feature frames/s, above any
+            motion frame rate in use: 25, 30, 60 fps).
+        n_mels: mel bands. f_min, f_max: their range in Hz (f_max None = Nyquist).
+        width: channels of the mel network = d_a, the audio feature size it outputs.
+        layers: residual dilated-conv blocks of the mel network (dilations 1, 2, 4, ...).
+        kernel_size: their kernel (odd).
+        wavlm: local directory or hub id for ``WavLMModel.from_pretrained``.
+        freeze_feature_encoder: keep WavLM's convolutional feature encoder frozen (the paper).
+        normalize_waveform: zero-mean / unit-variance each waveform before WavLM (over its
+            valid samples), as WavLM's feature extractor does.
+    """
+
+    kind: str = "mel"
+    sample_rate: int = 16000
+    n_fft: int = 400
+    hop_length: int = 160
+    n_mels: int = 80
+    f_min: float = 20.0
+    f_max: float | None = None
+    width: int = 64
+    layers: int = 4
+    kernel_size: int = 3
+    wavlm: str | None = None
+    freeze_feature_encoder: bool = True
+    normalize_waveform: bool = True
+
+
+@dataclass
+class DecoderConfig:
+    """Viseme transformer decoder (FaceFormer-style; ``docs/model.md``).
+
+    Attributes:
+        d_model: feature size d_m of the decoder and of the viseme features Z.
+        heads: attention heads (d_model must divide by it).
+        layers: decoder layers (the paper: "multi-layer"; 2 here).
+        ffn: hidden size of each feed-forward block.
+        period: frames per period of the periodic positional encoding and of the periodic
+            ALiBi bias (30 = one second at 30 fps; use the corpus fps).
+        align_window: the alignment mask lets motion frame t attend to audio frames
+            t - w … t + w (both at the motion frame rate); 0 = FaceFormer's diagonal.
+        dropout: dropout inside the decoder (training only).
+        max_len: size hint (frames) for the cached bias table; it grows on demand, so longer
+            sequences work — this is not a limit.
+    """
+
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 2
+    ffn: int = 128
+    period: int = 30
+    align_window: int = 1
+    dropout: float = 0.1
+    max_len: int = 600
+
+
+@dataclass
+class StyleConfig:
+    """Style encoder, enhancement (eq. 1–2) and style infusion (eq. 4–5).
+
+    Attributes:
+        d_s: style vector size (64 ≥ the 36 speakers of the default corpus, so the one-hot
+            centre initialisation of L_s needs no projection).
+        primitives: e, the number of style primitives (W_i, b_i).
+        tcn_layers: residual dilated-conv blocks of each extractor (dilations 1, 2, 4, ...).
+        tcn_width: their channels.
+        tcn_kernel: their kernel size (odd).
+        alpha: α of eq. 2, Ŝ_g = S_r + α·S_bias (paper: 0.1); overridable per call.
+    """
+
+    d_s: int = 64
+    primitives: int = 16
+    tcn_layers: int = 4
+    tcn_width: int = 64
+    tcn_kernel: int = 5
+    alpha: float = 0.1
+
+
+@dataclass
+class MeshConfig:
+    """The animated mesh.
+
+    Attributes:
+        num_vertices: V. 468 is the default face model's count; set it from the data (the
+            network never assumes a particular V).
+        fps: motion frame rate (frames/s); audio features are resampled to it.
+        motion_scale: data units per normalised motion unit. The network sees motion / scale
+            and outputs displacements in data units; training sets it from the corpus (e.g.
+            the std of motion = vertices − template), 1.0 = no normalisation.
+    """
+
+    num_vertices: int = 468
+    fps: float = 30.0
+    motion_scale: float = 1.0
+
+
+@dataclass
+class ModelConfig:
+    """The whole network: ``audio``, ``decoder``, ``style``, ``mesh`` sections."""
+
+    audio: AudioEncoderConfig = field(default_factory=AudioEncoderConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    style: StyleConfig = field(default_factory=StyleConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready nested dict of every field (round-trips through :meth:`from_dict`)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "<model config>") -> ModelConfig:
+        """Build and validate a config; missing keys take their defaults.
+
+        Args:
+            data: nested dict as written by :meth:`to_dict` (or a subset of it).
+            source: file name shown in errors.
+        Raises:
+            ConfigError: an unknown key (named with its section and the known keys), a value
+                of the wrong type, or an invalid value.
+        """
+        cfg = _build(cls, data, "", source)
+        cfg.validate(source)
+        return cfg
+
+    def validate(self, source: str = "<model config>") -> None:
+        """Check values that types cannot express. Raises :class:`ConfigError`."""
+        a, d, s, m = self.audio, self.decoder, self.style, self.mesh
+        checks = [
+            (a.kind in AUDIO_KINDS, f"audio.kind must be one of {', '.join(AUDIO_KINDS)}, "
+                                    f"not {a.kind!r}"),
+            (a.kind != "wavlm" or bool(a.wavlm), "audio.wavlm (a local directory or hub id) "
+                                                 "is required when audio.kind is 'wavlm'"),
+            (a.sample_rate > 0 and a.hop_length > 0 and a.n_fft >= a.hop_length,
+             "audio needs sample_rate > 0, hop_length > 0 and n_fft >= hop_length"),
+            (a.sample_rate / a.hop_length >= m.fps,
+             f"audio feature rate {a.sample_rate / a.hop_length:g} Hz is below mesh.fps "
+             f"{m.fps:g}; lower audio.hop_length"),
+            (a.n_mels > 0 and a.width > 0 and a.layers >= 0, "audio sizes must be positive"),
+            (a.kernel_size % 2 == 1, "audio.kernel_size must be odd"),
+            (d.d_model > 0 and d.heads > 0 and d.d_model % d.heads == 0,
+             f"decoder.d_model ({d.d_model}) must be a positive multiple of decoder.heads "
+             f"({d.heads})"),
+            (d.layers >= 1 and d.ffn > 0, "decoder.layers and decoder.ffn must be >= 1"),
+            (d.period >= 1 and d.align_window >= 0 and d.max_len >= 1,
+             "decoder.period >= 1, decoder.align_window >= 0, decoder.max_len >= 1"),
+            (0.0 <= d.dropout < 1.0, "decoder.dropout must be in [0, 1)"),
+            (s.d_s > 0 and s.primitives >= 1 and s.tcn_layers >= 0 and s.tcn_width > 0,
+             "style sizes must be positive (primitives >= 1)"),
+            (s.tcn_kernel % 2 == 1, "style.tcn_kernel must be odd"),
+            (m.num_vertices >= 1 and m.fps > 0 and m.motion_scale > 0,
+             "mesh.num_vertices >= 1, mesh.fps > 0 and mesh.motion_scale > 0"),
+        ]
+        for ok, problem in checks:
+            if not ok:
+                raise ConfigError(source, problem)
+
+
+_T = TypeVar("_T")
+
+
+def _build(cls: type[_T], data: Any, prefix: str, source: str) -> _T:
+    """Instantiate dataclass ``cls`` from ``data``, strictly (no unknown keys, typed values)."""
+    where = prefix.rstrip(".") or "config"
+    if not isinstance(data, dict):
+        raise ConfigError(source, f"{where} must be a mapping, not {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(source, f"unknown key '{prefix}{unknown[0]}' in {where} "
+                                  f"(known: {', '.join(sorted(known))})")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            kwargs[name] = _build(tp, value, f"{prefix}{name}.", source)
+        else:
+            kwargs[name] = _check_type(value, tp, f"{prefix}{name}", source)
+    return cls(**kwargs)
+
+
+def _check_type(value: Any, tp: Any, name: str, source: str) -> Any:
+    """Return ``value`` if it fits ``tp`` (int accepted for float); else raise ConfigError."""
+    options = typing.get_args(tp) if isinstance(tp, types.UnionType) else (tp,)
+    for opt in options:
+        if opt is type(None) and value is None:
+            return None
+        if opt is bool and isinstance(value, bool):
+            return value
+        if opt is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if opt is float and isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        if opt is str and isinstance(value, str):
+            return value
+    want = " or ".join("null" if o is type(None) else o.__name__ for o in options)
+    raise ConfigError(source, f"{name} must be {want}, not {value!r}")
