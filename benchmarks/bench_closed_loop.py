@@ -166,25 +166,27 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict
         f"Bars (median over clips): lip motion error ≤ 20 %: {yes[ok['lip_motion_error']]}; "
         f"inner-lip gap r ≥ 0.95: {yes[ok['lip_gap_r']]}; rotation error ≤ 2° (median): "
         f"{yes[ok['rotation_error_deg']]}.", "",
-        "## Why the bars fail", "",
+        "## Why the lip bars fail", "",
         f"- **The landmarks, not the fit.** MediaPipe's landmarks mapped with the *true* pose "
-        f"(no fitting) already miss the true lip motion by "
+        f"(no fitting) miss the true lip motion by "
         f"{100 * s['landmark_lip_motion_error_centred']:.0f} % of its RMS "
-        f"({100 * s['landmark_lip_motion_error_xy']:.0f} % in x, y alone; z is a guess from "
-        f"one view) and their inner-lip gap correlates at r = {s['landmark_lip_gap_r']:.2f}; "
-        f"the fit ({100 * s['lip_motion_error_centred']:.0f} % centred) is no worse than its "
-        "input, and the rig prior even helps. The true mesh reprojects onto MediaPipe's "
-        "landmarks with 2.5–3.7 px RMSE (the real clips: 0.3–0.5 px fit RMSE): on this "
-        "render MediaPipe's face prior shapes the lips more than the image does.",
-        "- **Head turns.** The reconstructed yaw is ~20–25 % short of the true ±30° (seed 0 "
-        "while developing: 30° → 23°) and pitch picks up a yaw-correlated error, so the "
-        "rotation error grows with the turn (frontal clip, seed 10 while developing: 1.1° "
-        "median; ±30° clips: 3.5–6.5°). A constant offset cannot remove a gain error.",
-        "- What was tried: without the photo skirt (a bare face mask on the background) the "
-        "truth's reprojection RMSE was 3.7 px with 7 px on the forehead (the pose's stable "
-        "points); the skirt brought the stable points to 1.8 px and frontal rotation error "
-        "from 1.4° to 1.1°, but did not change the lip errors. 512x512 with a larger face "
-        "was no better.", "",
+        f"({100 * s['landmark_lip_motion_error_xy']:.0f} % in canonical x, y, which at ±30° "
+        f"yaw still mix in MediaPipe's z) and their inner-lip gap correlates at "
+        f"r = {s['landmark_lip_gap_r']:.2f}. The rig fit in the image's x, y through the "
+        "*true* pose and the *true* speaker template (measured while developing, seeds 0-2: "
+        "lip error 66-95 %, gap r 0.65-0.88) is the ceiling of any landmark fit; the same fit "
+        "on the true mesh's own projection (+0.3 px noise) reaches 14-23 % and r > 0.99, so the "
+        "fit itself would meet the bars. The true mesh reprojects onto MediaPipe's landmarks "
+        "with 2.5-3.7 px RMSE (1.7-2.2 px of it varying over time after a per-frame affine "
+        "map) against a lip motion of ~4 px RMS in the image.",
+        "- **Light from below.** MediaPipe's raw image gap |L13 − L14| follows the true gap "
+        "at r = 0.46-0.76 on the clips lit from below (seeds 0, 1, 3: elevation −27° to −49°) "
+        "and 0.91-0.96 on the others (lag 0, frontal frames alike): the lip contour of the "
+        "photo texture is weak and MediaPipe's face prior shapes it more than the image does.",
+        "- **Rotation** (bar met): the pose is fitted in the image's x, y (MediaPipe's z "
+        "weighted 0.01), which removed the 20-25 % yaw gain error of the 3-D alignment; the "
+        "remaining error is a slow, pose-dependent landmark bias (temporal smoothing of the "
+        "fitted rotations does not reduce it), largest on the clips lit from below.", "",
     ]
     return "\n".join(lines) + "\n"
 

@@ -10,23 +10,29 @@ y up, z toward the viewer) of frame t is seen at
     q_t = s * R_t @ p + t_t        (pixels; the image position is q_t[:2], its depth q_t[2])
 
 with R_t a proper rotation (det +1; a frontal head has R = diag(1, -1, -1), the flip of y and z
-between the two frames), s ONE scale per video (pixels per metre) and t_t a translation in
-pixels. This is exactly MeshSequence ``pose``: ``pose[:3, :3] = s * R_t``, ``pose[:3, 3] = t_t``.
+between the two frames), s_t the scale (pixels per metre: the video's scale, the median over
+detected frames, times a per-frame weak-perspective factor; ``FitOptions(frame_scale=False)``
+= one scale for every frame) and t_t a translation in pixels. This is exactly MeshSequence
+``pose``: ``pose[:3, :3] = s_t * R_t``, ``pose[:3, 3] = t_t``.
+
+All residuals are measured in the image with the axis weights (1, 1, ``z_weight``): x, y
+count, MediaPipe's z (a guess from one view) barely does.
 
 Fitting steps (:func:`fit_track`):
-1. per-frame similarity (closed-form Umeyama, ``rig_fit.similarity_align``) of the model
-   template's stable points (forehead, nose bridge, eye corners) onto the landmarks;
-2. the video's scale = median of the per-frame scales over detected frames, then rotation and
-   translation re-solved with that scale fixed (Umeyama's rotation does not depend on the
-   scale; the translation does);
-3. landmarks brought into the canonical frame, the speaker's neutral face (a free per-vertex
-   template, its rest face) and per-frame rig coefficients fitted on the detected frames
-   (``rig_fit.fit_template_and_expressions``, lips weighted higher);
-4. pose re-solved against the speaker's own face *with its current expression* (so raised brows
-   or blinks do not tilt the head), steps 3-4 repeated ``pose_rounds`` times;
-5. final template and coefficients of all frames solved jointly over the whole (T, K) block
-   with a temporal smoothness term (:func:`smooth_bounded_fit`), then the rest-face rule on
-   the smoothed curves; an optional small per-frame residual.
+1. per-frame similarity (closed-form Umeyama, ``rig_fit.similarity_align``, x, y and z) of
+   the model template's pose points (the stable points: forehead, nose bridge, eye corners,
+   plus the nose; never lips or jaw) onto the landmarks: the initial pose;
+2. the pose refined in the image (:func:`refine_pose`: scaled orthographic, Gauss-Newton on a
+   kornia axis-angle increment, all frames at once);
+3. the speaker's template and per-frame rig coefficients through the fitted pose
+   (:func:`projected_rig_fit`: the image residual of template + rig, lips weighted higher,
+   bounds, ridge (stronger on shapes rarely used in speech), temporal smoothness, a weak
+   prior toward the model template);
+4. pose re-solved against the speaker's own face *with its current expression*, alternated
+   with the pose points' own 3-D shape (structure from motion), pose points reweighted by
+   their consistency; steps 3-4 repeated ``pose_rounds`` times;
+5. the final template and coefficients (step 3 with ``smooth_iters``), then the rest-face
+   rule on the smoothed curves; an optional small per-frame residual.
 
 Vertex i of the face model is landmark i (i < V <= 478): the default model has V = 468.
 """
@@ -44,17 +50,23 @@ import torch
 from torch import Tensor
 
 from .face_model import FaceModel, load_face_model
-from .rig_fit import fit_expressions, fit_template_and_expressions, similarity_align
+from .rig_fit import similarity_align
 
 __all__ = [
-    "CANONICAL_TO_IMAGE", "FitOptions", "FitResult", "fit_track", "interpolate_poses",
-    "resample_plan", "rotation_angle_deg", "second_difference", "smooth_bounded_fit",
-    "smoothness_weight",
+    "CANONICAL_TO_IMAGE", "RARE_SHAPES", "FitOptions", "FitResult", "fit_track",
+    "interpolate_poses", "projected_rig_fit", "refine_pose", "resample_plan",
+    "rotation_angle_deg", "second_difference", "smooth_bounded_fit", "smoothness_weight",
 ]
 
 #: Rotation taking canonical axes (x right, y up, z to the viewer) to image axes (x right,
 #: y down, z away from the camera): the pose of a frontal head. det = +1.
 CANONICAL_TO_IMAGE = np.diag([1.0, -1.0, -1.0])
+
+
+#: Rig shapes rarely used in speech: a stronger ridge (``FitOptions.rare_ridge``) so that they do
+#: not absorb landmark distortion.
+RARE_SHAPES: tuple[str, ...] = ("jawForward", "jawLeft", "jawRight", "mouthLeft", "mouthRight",
+                                "cheekPuff", "noseSneerLeft", "noseSneerRight")
 
 
 @dataclass(frozen=True)
@@ -70,12 +82,34 @@ class FitOptions:
         invalid_weight: data weight of frames without a detected face (their landmarks are
             interpolated), so that smoothness shapes them more than their fake data.
         pose_rounds: template fit / pose re-solve alternations (step 3-4).
-        template_rounds: alternations inside ``fit_template_and_expressions``.
-        iters: FISTA iterations per coefficient solve.
+        template_rounds: unused since the fit moved to the image (kept so that stored option
+            dicts still load).
+        iters: FISTA iterations of each pose round's template + coefficient solve.
         smooth_iters: FISTA iterations of the final smoothed solve (warm-started).
         residual: add a per-frame per-vertex residual to the output vertices (off by default:
             the rig alone is what the style model learns from).
         residual_shrink: the fraction of the landmark-minus-rig difference kept as residual.
+        z_weight: weight of the squared image-z residual relative to x, y in the pose and the
+            rig fit (MediaPipe's z is a guess from one view: on rendered faces its error was
+            1.2-6.5x the true z motion); 0.01 = the fit is in the image's x, y.
+        frame_scale: a weak-perspective scale factor per frame (the head moving toward or
+            away from the camera), estimated from the pose points; the video's scale is
+            the median. False = one scale for every frame.
+        pose_iters: Gauss-Newton steps per pose solve.
+        template_prior: weight (per frame of data, relative to one point's x, y) pulling the
+            speaker's template toward the model template (fixes the depth of points no view
+            constrains).
+        rare_ridge: ridge multiplier of the shapes in ``rare_shapes``.
+        rare_shapes: rig shapes rarely used in speech (stronger prior, so that they do not
+            absorb landmark distortion).
+        pose_regions: face-model regions added to the stable points for the pose (nose:
+            rigid, never lips or jaw).
+        pose_reweight: weight each pose point by 1 / (its mean squared residual +
+            ``pose_noise_px``²) after the first round (points MediaPipe places
+            inconsistently count less).
+        pose_noise_px: the floor of that weighting (pixels).
+        shape_rounds: per pose round, alternations of the pose and the pose points' own 3-D
+            shape (structure from motion of the pose points, expression held).
     """
 
     lip_weight: float = 3.0
@@ -84,10 +118,20 @@ class FitOptions:
     invalid_weight: float = 0.1
     pose_rounds: int = 2
     template_rounds: int = 2
-    iters: int = 80
-    smooth_iters: int = 250
+    iters: int = 40
+    smooth_iters: int = 150
     residual: bool = False
     residual_shrink: float = 0.5
+    z_weight: float = 0.01
+    frame_scale: bool = True
+    pose_iters: int = 3
+    template_prior: float = 0.01
+    rare_ridge: float = 30.0
+    rare_shapes: tuple[str, ...] = RARE_SHAPES
+    pose_regions: tuple[str, ...] = ("nose",)
+    pose_reweight: bool = True
+    pose_noise_px: float = 0.5
+    shape_rounds: int = 4
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -102,11 +146,13 @@ class FitResult:
             (+ residual when requested).
         template: float32 (V, 3) the speaker's neutral (rest) face, metres.
         coefficients: float32 (T, K) rig weights within the rig's bounds.
-        pose: float32 (T, 4, 4) canonical metres → image pixels (``s R_t``, ``t_t``).
+        pose: float32 (T, 4, 4) canonical metres → image pixels (``s_t R_t``, ``t_t``).
         rotation: float64 (T, 3, 3) R_t (canonical → image axes, det +1).
         translation: float64 (T, 3) t_t in pixels.
-        scale: pixels per metre, one for the video.
-        frame_scales: float64 (T,) the per-frame Umeyama scales the median came from.
+        scale: pixels per metre, the video's scale (median of ``frame_scales`` over the
+            detected frames).
+        frame_scales: float64 (T,) s_t, the per-frame scales of the pose (all equal with
+            ``FitOptions(frame_scale=False)``).
         residual: float32 (T, V, 3) metres or None.
         rmse_px: float64 (T,) per-frame reprojection RMSE in pixels of template + rig (no
             residual) against the landmarks' x, y: sqrt(mean over the V points of |Δxy|²).
@@ -323,11 +369,185 @@ def resample_plan(times: np.ndarray, fps: float,
     return i0.astype(np.int64), i1.astype(np.int64), w
 
 
+# ------------------------------------------------------------------------------ pose (2-D)
+
+def _skew(v: Tensor) -> Tensor:
+    """(…, 3) → (…, 3, 3) cross-product matrices [v]× (so [v]× u = v × u)."""
+    z = torch.zeros_like(v[..., 0])
+    x, y, w = v.unbind(-1)
+    return torch.stack([torch.stack([z, -w, y], -1), torch.stack([w, z, -x], -1),
+                        torch.stack([-y, x, z], -1)], -2)
+
+
+def refine_pose(model: Tensor, target: Tensor, R: Tensor, scale: Tensor,
+                axis_weights: Tensor, ok: Tensor, iters: int = 8,
+                frame_scale: bool = True, point_weights: Tensor | None = None,
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """Scaled-orthographic pose of model points seen as ``target``, all frames at once.
+
+    Minimises ``Σ_i |diag(√w) (s_t R_t m_ti + t_t − p_ti)|²`` per frame, w = ``axis_weights``
+    (x, y, z of the image; a small z weight = a pose from the 2-D image positions, MediaPipe's
+    z barely counting). Gauss-Newton on a rotation increment (R ← exp([δ]×) R, kornia), the
+    translation in closed form (the weighted centroid); the scale per frame (log-scale in
+    the same Gauss-Newton step) with ``frame_scale``, else one scale for the video (closed
+    form over the ``ok`` frames after each step).
+
+    Args:
+        model: (N, 3) or (T, N, 3) canonical points (metres).
+        target: (T, N, 3) image points (pixels).
+        R: (T, 3, 3) initial rotations.
+        scale: (T,) initial scales (px/m).
+        axis_weights: (3,) weights of the x, y, z residuals.
+        ok: (T,) frames that set the video's scale (``frame_scale=False``).
+        iters: Gauss-Newton steps.
+        frame_scale: a scale per frame (else one per video).
+
+    Returns:
+        R (T, 3, 3), s (T,), t (T, 3).
+    """
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    T, N = target.shape[:2]
+    M = model.expand(T, *model.shape[-2:]) if model.dim() == 2 else model
+    pw = torch.ones(N, dtype=target.dtype, device=target.device) if point_weights is None \
+        else point_weights.to(target) / point_weights.to(target).mean()
+    m0 = torch.einsum("n,tnc->tc", pw, M) / pw.sum()
+    p0 = torch.einsum("n,tnc->tc", pw, target) / pw.sum()
+    mc = M - m0[:, None]
+    pc = target - p0[:, None]
+    sw = axis_weights.to(target).sqrt()[None, :] * pw.sqrt()[:, None]  # (N, 3)
+    s = scale.to(target).clone()
+    eye = torch.eye(4 if frame_scale else 3, dtype=target.dtype, device=target.device)
+    for _ in range(iters):
+        y = torch.einsum("tij,tnj->tni", R, mc)
+        r = sw * (s[:, None, None] * y - pc)
+        J = -(s[:, None, None, None] * sw[:, :, None]) * _skew(y)  # (T, N, 3, 3)
+        if frame_scale:
+            J = torch.cat([J, (sw * s[:, None, None] * y)[..., None]], -1)
+        Hn = torch.einsum("tnap,tnaq->tpq", J, J)
+        g = torch.einsum("tnap,tna->tp", J, r)
+        damp = 1e-9 * torch.diagonal(Hn, dim1=-2, dim2=-1).sum(-1)[:, None, None] + 1e-300
+        d = -torch.linalg.solve(Hn + damp * eye, g[..., None])[..., 0]
+        R = axis_angle_to_rotation_matrix(d[:, :3].contiguous()) @ R
+        if frame_scale:
+            s = s * torch.exp(d[:, 3])
+        else:
+            y = sw * torch.einsum("tij,tnj->tni", R, mc)
+            num = (y * sw * pc)[ok].sum()
+            s = torch.full_like(s, float(num / (y * y)[ok].sum().clamp_min(1e-300)))
+    t = p0 - s[:, None] * torch.einsum("tij,tj->ti", R, m0)
+    return R, s, t
+
+
+def _template_given(X: Tensor, G: Tensor, frame_weights: Tensor, expression: Tensor,
+                    vertex_weights: Tensor, prior: float, template_ref: Tensor) -> Tensor:
+    """The template minimising the data term of :func:`projected_rig_fit` for fixed
+    expression offsets ``expression`` (T, N, 3): per point a 3 × 3 solve,
+    ``(w Ḡ + μ) τ = w Σ_t ω_t G_t (x_t − e_t) + μ τ_ref``."""
+    w = frame_weights.to(X)
+    Gbar = torch.einsum("t,tab->ab", w, G)
+    A = vertex_weights[:, None, None] * Gbar + prior * torch.eye(3, dtype=X.dtype,
+                                                                 device=X.device)
+    T, N, _ = X.shape
+    wG = (w[:, None, None] * G).permute(1, 0, 2).reshape(3, 3 * T)  # [a, (t, b)]
+    D = (X - expression).permute(0, 2, 1).reshape(3 * T, N)  # [(t, b), n]
+    rhs = vertex_weights[:, None] * (wG @ D).T + prior * template_ref
+    return torch.linalg.solve(A, rhs[..., None])[..., 0]
+
+
+# ------------------------------------------------------------------ rig fit in the image
+
+def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tensor,
+                      vertex_weights: Tensor, lo: Tensor, hi: Tensor, ridge: Tensor,
+                      template_ref: Tensor, template_prior: float, times: Tensor,
+                      lam: float, dt_ref: float, iters: int,
+                      x0: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Template τ and bounded coefficients C of all frames with a per-frame data metric.
+
+    Minimises over τ (V, 3) free and lo ≤ C ≤ hi:
+
+        ½ Σ_t ω_t Σ_v w_v (τ_v + S_v c_t − x_tv)ᵀ G_t (τ_v + S_v c_t − x_tv)
+        + ½ Σ_t ω_t c_tᵀ diag(ρ) c_t + ½ μ Σ_v |τ_v − τ_ref,v|²
+        + ½ λ Σ_i ω'_i |S (D C)_i|²_H̄
+
+    x_t: the landmarks in the canonical frame (the pose removed), G_t = R_tᵀ diag(w) R_t the
+    image's axis weights seen in the canonical frame (z small: the fit is in the image's x, y,
+    through the pose), so s² (y − x_t)ᵀ G_t (y − x_t) is the weighted image residual.
+    τ is eliminated exactly in every FISTA step (per vertex a 3 × 3 solve that shares one
+    eigenbasis, Ḡ = Σ ω_t G_t), so each step costs O(T K² + V K): no (T, V) products.
+
+    Args:
+        X: (T, V, 3) canonical landmarks (metres).
+        G: (T, 3, 3) data metric per frame.
+        frame_weights: (T,) ω_t.
+        shapes: (K, V, 3) S.
+        vertex_weights: (V,) w_v.
+        lo, hi: (K,) bounds.
+        ridge: (K,) ρ (absolute).
+        template_ref: (V, 3) τ_ref of the template prior.
+        template_prior: μ (absolute).
+        times, lam, dt_ref: the smoothness term (see :func:`smooth_bounded_fit`).
+        iters: FISTA iterations.
+        x0: (T, K) warm start.
+
+    Returns:
+        template (V, 3) and coefficients (T, K).
+    """
+    T, V, _ = X.shape
+    w = frame_weights.to(X)
+    Sw = shapes * vertex_weights[None, :, None]
+    Mab = torch.einsum("kva,lvb->abkl", Sw, shapes)  # (3, 3, K, K)
+    Ht = torch.einsum("tab,abkl->tkl", G, Mab)  # per-frame data Hessians
+    GX = torch.einsum("tab,tvb->tva", G, X)
+    b = torch.einsum("kva,tva->tk", Sw, GX)
+    Gbar = torch.einsum("t,tab->ab", w, G)
+    ev, U = torch.linalg.eigh(Gbar)
+    dinv = 1.0 / (vertex_weights[:, None] * ev[None] + template_prior)  # (V, 3) in U's basis
+    rhs0 = vertex_weights[:, None] * torch.einsum("t,tva->va", w, GX) \
+        + template_prior * template_ref
+    Hbar = torch.einsum("t,tkl->kl", w, Ht) / w.sum()
+    smooth = lam > 0 and T >= 3
+    if smooth:
+        a, bb, c, om = second_difference(times.to(X), dt_ref)
+        absd = (a.abs(), bb.abs(), c.abs())
+        rows = _apply_dt((om * (absd[0] + absd[1] + absd[2]))[:, None], *absd)
+        q_max = float(rows.max())
+    else:
+        q_max = 0.0
+    h_t = torch.linalg.eigvalsh(Ht).amax(-1)
+    L = float((w * (h_t + ridge.max())).max()) \
+        + lam * q_max * float(torch.linalg.eigvalsh(Hbar).max())
+
+    K = shapes.shape[0]
+    wG9 = (w[:, None, None] * G).reshape(T, 9)
+    G9 = G.reshape(T, 9)
+    S_vkb = shapes.permute(1, 0, 2).reshape(V, 3 * K)  # [v, (k, b)]
+    Sw_kav = Sw.permute(0, 2, 1).reshape(3 * K, V)  # [(k, a), v]
+
+    def template_of(Y: Tensor) -> Tensor:
+        Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
+        rhs = rhs0 - vertex_weights[:, None] * (S_vkb @ Q)
+        return ((rhs @ U) * dinv) @ U.T
+
+    x = (x0 if x0 is not None else torch.zeros_like(b)).clamp(lo, hi)
+    y, tk = x, 1.0
+    for _ in range(iters):
+        N = (Sw_kav @ template_of(y)).reshape(K, 9)  # [k, (a, b)]
+        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + G9 @ N.T - b + ridge * y)
+        if smooth:
+            grad = grad + lam * _apply_dt(om[:, None] * _apply_d(y, a, bb, c), a, bb, c) @ Hbar
+        x_new = (y - grad / L).clamp(lo, hi)
+        t_new = (1 + (1 + 4 * tk * tk) ** 0.5) / 2
+        y = x_new + ((tk - 1) / t_new) * (x_new - x)
+        x, tk = x_new, t_new
+    return template_of(x), x
+
+
 # ---------------------------------------------------------------------------------- the fit
 
-def _to_canonical(P: Tensor, R: Tensor, s: float, t: Tensor) -> Tensor:
-    """Invert q = s R p + t per frame: (T, N, 3) pixels → canonical metres."""
-    return torch.einsum("tji,tnj->tni", R, P - t[:, None]) / s
+def _to_canonical(P: Tensor, R: Tensor, s: Tensor, t: Tensor) -> Tensor:
+    """Invert q = s_t R_t p + t_t per frame: (T, N, 3) pixels → canonical metres."""
+    return torch.einsum("tji,tnj->tni", R, P - t[:, None]) / s[:, None, None]
 
 
 def _rigid_with_scale(model: Tensor, target: Tensor, s: float) -> tuple[Tensor, Tensor]:
@@ -412,50 +632,73 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
     template0 = fm.template.to(dev, dtype)
     shapes = fm.shapes.to(dev, dtype)
     bounds = torch.as_tensor(fm.arrays.shape_bounds).to(dev, dtype)
-    stable = torch.as_tensor(fm.regions["stable"], device=dev)
+    lo, hi = bounds[:, 0], bounds[:, 1]
+    pose_idx = fm.regions["stable"]
+    for name in opt.pose_regions:
+        pose_idx = np.union1d(pose_idx, fm.regions[name])
+    stable = torch.as_tensor(pose_idx, device=dev)
     w_v = torch.ones(V, dtype=dtype, device=dev)
     w_v[torch.as_tensor(fm.regions["lips"], device=dev)] = opt.lip_weight
     Ps = P[:, stable]
+    axis_w = torch.tensor([1.0, 1.0, opt.z_weight], dtype=dtype, device=dev)
 
-    # 1-2. per-frame similarity, one scale per video (median over detected frames)
-    _, s_t, _ = similarity_align(template0[stable].expand(T, -1, -1), Ps)
-    scale = float(s_t[ok].median())
+    # 1. per-frame similarity (3-D Umeyama), one scale per video: the initial pose
+    _, s_um, _ = similarity_align(template0[stable].expand(T, -1, -1), Ps)
+    scale = float(s_um[ok].median())
     R, t = _rigid_with_scale(template0[stable], Ps, scale)
+    s_t = torch.full((T,), scale, dtype=dtype, device=dev)
+    # 2. the pose from the image (x, y; z down-weighted) against the model's stable points
+    R, s_t, t = refine_pose(template0[stable], Ps, R, s_t, axis_w, ok, opt.pose_iters,
+                            opt.frame_scale)
+    scale = float(s_t[ok].median())
 
-    # 3-4. speaker template + expressions, pose re-solved against the speaker's face
-    template = template0
-    C = torch.zeros(T, fm.num_shapes, dtype=dtype, device=dev)
-    for _ in range(max(1, opt.pose_rounds)):
-        X = _to_canonical(P, R, scale, t)
-        template, _ = fit_template_and_expressions(X[ok], template, shapes, bounds, w_v,
-                                                   opt.ridge, opt.template_rounds, opt.iters)
-        C = fit_expressions(X, template, shapes, bounds, w_v, opt.ridge, opt.iters)
-        model = template + torch.einsum("tk,kvc->tvc", C, shapes)
-        R, t = _rigid_with_scale(model[:, stable], Ps, scale)
-
-    # 5. final: template and coefficients of all frames jointly, with the smoothness term
-    X = _to_canonical(P, R, scale, t)
-    sw = w_v.sqrt()[:, None]
-    A = (shapes * sw).reshape(shapes.shape[0], -1).T  # (3V, K)
-    B = ((X - template0) * sw).reshape(T, -1)
-    H = A.T @ A
-    ridge = opt.ridge * float(torch.diagonal(H).mean())
+    H3 = torch.einsum("kva,lva->kl", shapes * w_v[None, :, None], shapes)
+    rare = torch.tensor([n in opt.rare_shapes for n in fm.shape_names], device=dev)
+    ridge = opt.ridge * float(torch.diagonal(H3).mean()) \
+        * torch.where(rare, opt.rare_ridge, 1.0).to(dtype)
     dt_ref = float((tt[1:] - tt[:-1]).median())
     lam = smoothness_weight(opt.smooth_hz, dt_ref)
     fw = torch.where(ok, 1.0, opt.invalid_weight).to(dtype)
-    C = smooth_bounded_fit(H, B @ A, bounds[:, 0], bounds[:, 1], fw, tt, lam, dt_ref,
-                           opt.smooth_iters, x0=C, ridge=ridge, free_template=True)
-    template = (fw[:, None, None] * (X - torch.einsum("tk,kvc->tvc", C, shapes))).sum(0) \
-        / fw.sum()
+    mu = opt.template_prior * float(fw.sum())
+
+    def solve(iters: int, C0: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        X = _to_canonical(P, R, s_t, t)
+        G = torch.einsum("tai,a,taj->tij", R, axis_w, R)
+        tau, C = projected_rig_fit(X, G, fw, shapes, w_v, lo, hi, ridge, template0, mu, tt,
+                                   lam, dt_ref, iters, C0)
+        return X, tau, C
+
+    # 3-4. speaker template + expressions, pose re-solved against the speaker's face
+    C = None
+    for _ in range(max(0, opt.pose_rounds)):
+        _, template, C = solve(opt.iters, C)
+        model = template[stable] + torch.einsum("tk,kvc->tvc", C, shapes[:, stable])
+        expr = model - template[stable]
+        pw = None
+        if opt.pose_reweight:
+            q = s_t[:, None, None] * torch.einsum("tij,tnj->tni", R, model) + t[:, None]
+            r2 = ((q - Ps)[..., :2] ** 2).sum(-1)[ok].mean(0)
+            pw = 1.0 / (r2 + opt.pose_noise_px ** 2)
+        for _ in range(max(1, opt.shape_rounds)):
+            R, s_t, t = refine_pose(model, Ps, R, s_t, axis_w, ok, opt.pose_iters,
+                                    opt.frame_scale, pw)
+            # the pose points' own 3-D shape given the poses (structure from motion)
+            Xs = _to_canonical(Ps, R, s_t, t)
+            Gs = torch.einsum("tai,a,taj->tij", R, axis_w, R)
+            model = _template_given(Xs, Gs, fw, expr, w_v[stable], mu, template0[stable]) \
+                + expr
+    # 5. final: template and coefficients of all frames jointly, with the smoothness term
+    X, template, C = solve(opt.smooth_iters, C)
+    scale = float(s_t[ok].median())
     # The rest face: every shape at its lower bound in at least one detected frame (moves a
     # constant between template and rig; the vertices are unchanged). Taken on the smoothed
     # curves, whose minimum is far less biased by landmark noise than per-frame fits.
-    rest = C[ok].min(0).values - bounds[:, 0]
+    rest = C[ok].min(0).values - lo
     template = template + torch.einsum("k,kvc->vc", rest, shapes)
     C = C - rest
 
     rig = template + torch.einsum("tk,kvc->tvc", C, shapes)
-    proj = scale * torch.einsum("tij,tnj->tni", R, rig) + t[:, None]
+    proj = s_t[:, None, None] * torch.einsum("tij,tnj->tni", R, rig) + t[:, None]
     rmse = ((proj[..., :2] - P[..., :2]) ** 2).sum(-1).mean(-1).sqrt()
     residual = None
     verts = rig
@@ -463,7 +706,7 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
         residual = opt.residual_shrink * (X - rig)
         verts = rig + residual
     pose = torch.zeros(T, 4, 4, dtype=dtype, device=dev)
-    pose[:, :3, :3] = scale * R
+    pose[:, :3, :3] = s_t[:, None, None] * R
     pose[:, :3, 3] = t
     pose[:, 3, 3] = 1.0
     flip = torch.as_tensor(CANONICAL_TO_IMAGE, dtype=dtype, device=dev)

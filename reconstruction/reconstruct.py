@@ -194,7 +194,7 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
     warnings = list(track.warnings)
     s_ok = fit.frame_scales[track.valid]
     spread = float(np.percentile(s_ok, 95) / np.percentile(s_ok, 5) - 1.0)
-    if spread > 0.10:
+    if spread > 0.10 and not opt.frame_scale:
         warnings.append(f"the face's size in the image varies by {100 * spread:.0f} % "
                         "(the head moves toward or away from the camera); one scale per video "
                         "is used, so the fit is less accurate where the size differs most")

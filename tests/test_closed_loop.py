@@ -1,9 +1,10 @@
 """Closed loop through MediaPipe: a seeded synthetic clip → reconstruct_video → the truth.
 
 The issue-3 bars (lip motion error ≤ 20 %, inner-lip gap r ≥ 0.95, rotation error ≤ 2°) are
-asserted in ``test_closed_loop_bars`` — currently an expected failure: MediaPipe's landmarks
-on the rendered face miss the mesh's own lip motion (measured in docs/benchmarks/
-closed_loop.md, even with the true pose), so no fit of them can meet the bars.
+asserted in ``test_closed_loop_bars`` — currently an expected failure: the rotation bar is
+met on the benchmark, but MediaPipe's landmarks on the rendered face miss the mesh's own lip
+motion (docs/benchmarks/closed_loop.md: a rig fit through the *true* pose and template still
+leaves 66-95 % lip error), so no fit of them can meet the lip bars.
 ``test_closed_loop_runs`` pins what does hold, so regressions still show.
 """
 
@@ -81,7 +82,7 @@ def test_closed_loop_runs(result: dict[str, Any]) -> None:
 
 
 @pytest.mark.xfail(reason="MediaPipe landmarks on the rendered face do not follow the mesh's "
-                   "lip motion (see docs/benchmarks/closed_loop.md)", strict=False)
+                   "lip motion (lip bars; see docs/benchmarks/closed_loop.md)", strict=False)
 def test_closed_loop_bars(result: dict[str, Any]) -> None:
     """The issue-3 closed-loop bars."""
     m = result["m"]

@@ -82,8 +82,10 @@ def test_closed_loop_pose_scale_lips(fm):
     assert fit.scale == pytest.approx(SCALE, rel=0.01)
     assert np.abs(fit.translation[:, :2] - d["t"][:, :2]).max() < 1.5
     assert lip_motion_error(fm, d, fit) < 0.2
-    gap = np.linalg.norm(fit.vertices[:, 13] - fit.vertices[:, 14], axis=-1)
-    gap_true = np.linalg.norm(d["verts"][:, 13] - d["verts"][:, 14], axis=-1)
+    # the vertical inner-lip gap (the closed-loop benchmark's measure): the fit works in the
+    # image's x, y (z weighted 0.01), so the depth part of |v13 - v14| is the least certain
+    gap = fit.vertices[:, 13, 1] - fit.vertices[:, 14, 1]
+    gap_true = d["verts"][:, 13, 1] - d["verts"][:, 14, 1]
     assert np.corrcoef(gap, gap_true)[0, 1] > 0.99
     jaw = fm.shape_index("jawOpen")
     assert np.abs(fit.coefficients[:, jaw] - d["C"][:, jaw]).mean() < 0.05
