@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from stylespeaker.reconstruction.errors import InputError
-from stylespeaker.reconstruction.fileio import atomic_path
+from stylespeaker.reconstruction.fileio import atomic_path, read_json
 
 FORMAT = "stylespeaker-style"
 VERSION = 1
@@ -171,14 +171,7 @@ def parse_style(data: Any) -> StyleFile:
 def load_style(path: str | os.PathLike[str]) -> StyleFile:
     """Read and validate a style file (InputError naming the file and the problem)."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "file not found" if not p.exists() else "not a file")
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise InputError(p, "not a style file (not UTF-8 text)") from None
-    except json.JSONDecodeError as e:
-        raise InputError(p, f"not valid JSON (line {e.lineno}: {e.msg})") from None
+    data = read_json(p)
     try:
         return parse_style(data)
     except ValueError as e:

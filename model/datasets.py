@@ -22,7 +22,6 @@ Every problem is an :class:`InputError` naming the file (one line for the CLI).
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Iterator, Sequence
@@ -33,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ..reconstruction.errors import InputError
+from ..reconstruction.fileio import read_json
 from .corpus import layout as L
 
 KINDS = ("auto", "synthetic", "vocaset", "biwi", "generic")
@@ -306,12 +306,7 @@ def _biwi_split(subject: str, sentence: str, path: Path) -> str | None:
 
 def _read_split_file(path: Path) -> dict[str, str]:
     """id → split from a JSON ``{"train": [...], "val": [...], "test-a": [...], ...}``."""
-    if not path.is_file():
-        raise InputError(path, "split file not found")
-    try:
-        obj = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(path, f"not valid JSON ({' '.join(str(e).split())})") from None
+    obj = read_json(path, "split file")
     if not isinstance(obj, dict):
         raise InputError(path, "expected an object split -> list of sequence ids")
     out: dict[str, str] = {}

@@ -96,3 +96,26 @@ def atomic_dir(path: str | os.PathLike[str], force: bool = False) -> Iterator[Pa
     except BaseException:
         shutil.rmtree(tmp_path, ignore_errors=True)
         raise
+
+
+def read_json(path: str | os.PathLike[str], what: str = "file") -> object:
+    """Parse a JSON file; every failure is one InputError line naming the file.
+
+    Args:
+        what: how to call the file in "not found" messages (e.g. "metadata.json").
+    """
+    import json
+
+    p = Path(path)
+    if not p.exists():
+        raise InputError(p, f"{what} not found")
+    if not p.is_file():
+        raise InputError(p, f"{what} is not a file")
+    try:
+        return json.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise InputError(p, "not valid JSON (not UTF-8 text)") from None
+    except json.JSONDecodeError as e:
+        raise InputError(p, f"not valid JSON (line {e.lineno}: {e.msg})") from None
+    except OSError as e:
+        raise InputError(p, f"cannot read: {e.strerror or e}") from None

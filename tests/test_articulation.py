@@ -268,5 +268,5 @@ def test_load_phone_json(tmp_path: Path) -> None:
 def test_load_phone_json_rejects_malformed(tmp_path: Path, bad) -> None:
     with pytest.raises(InputError):
         A.load_phone_json(_write(tmp_path, bad))
-    with pytest.raises(InputError, match="no such file"):
+    with pytest.raises(InputError, match="not found"):
         A.load_phone_json(tmp_path / "missing.phone.json")

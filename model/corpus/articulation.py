@@ -28,7 +28,6 @@ segments × frames); only the per-segment set-up loops in Python.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -41,6 +40,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from ...reconstruction.errors import InputError
+from ...reconstruction.fileio import read_json
 from .phonemes import lookup
 from .styles import SpeakerStyle, SpeechCondition
 from .tts import PhoneSegment
@@ -530,12 +530,7 @@ def load_phone_json(path: str | os.PathLike[str]) -> list[PhoneSegment]:
             a word without phones, phones out of time order, or no phones at all.
     """
     p = Path(path)
-    try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(p, "no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise InputError(p, f"not a readable JSON file ({err})") from None
+    data = read_json(p)
     if not isinstance(data, dict) or not isinstance(data.get("w"), list):
         raise InputError(p, "expected an object with a 'w' list of words")
     out: list[PhoneSegment] = []

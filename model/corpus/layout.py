@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from ...reconstruction.errors import InputError
+from ...reconstruction.fileio import read_json
 
 FORMAT = "stylespeaker-corpus"
 """``metadata.json`` ``format`` value of our corpora."""
@@ -358,12 +359,7 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
         InputError: missing, not JSON, wrong format/version, missing keys.
     """
     p = Path(path)
-    if not p.is_file():
-        raise InputError(p, "metadata.json not found")
-    try:
-        meta = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(p, f"not valid JSON ({' '.join(str(e).split())})") from None
+    meta = read_json(p, "metadata.json")
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise InputError(p, f"not a {FORMAT} metadata file (format field)")
     if meta.get("version") != FORMAT_VERSION:
