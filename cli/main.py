@@ -111,6 +111,17 @@ Force = Annotated[bool, typer.Option("--force", help="Overwrite existing outputs
 Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda (default auto).")]
 
 
+def check_fps(fps: float) -> None:
+    """Refuse frame rates outside (0, 1000] (NaN included)."""
+    if not 0 < fps <= 1000:
+        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+
+
+def _stage_progress(cb: Callable[[int, int], None] | None):
+    """Adapt a ``cb(done, total)`` bar to the API's ``progress(stage, done, total)``."""
+    return (lambda stage, done, total: cb(done, total)) if cb else None
+
+
 def resolve_device(device: str) -> str:
     """``auto`` → cuda when available, else cpu; refuses unknown names and absent CUDA."""
     import torch
@@ -144,15 +155,14 @@ def reconstruct(
     per-frame rig weights), resampled to --fps from the container's timestamps."""
     from stylespeaker.reconstruction.reconstruct import reconstruct_to_file
 
-    if not fps > 0 or fps > 1000:
-        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+    check_fps(fps)
     if output.suffix.lower() != ".npz":
         raise InputError(output, "the output must be a .npz file")
     with _progress(quiet, "reconstructing") as cb:
         seq, rep = reconstruct_to_file(
             video, output, fps=fps, report_path=report, force=force,
             device=resolve_device(device),
-            progress=(lambda stage, done, total: cb(done, total)) if cb else None)
+            progress=_stage_progress(cb))
     if not quiet:
         rmse = rep.get("reprojection_rmse_px", {})
         med = rmse.get("median") if isinstance(rmse, dict) else None
@@ -256,12 +266,11 @@ def corpus_synth(
     for name, val in (("--speakers", speakers), ("--unseen", unseen), ("--sentences", sentences)):
         if val < 0 or (name != "--unseen" and val == 0):
             raise InputError(name, f"must be positive, got {val}")
-    if not 0 < fps <= 1000:
-        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+    check_fps(fps)
     with _progress(quiet, "synthesising") as cb:
         out = synth_corpus(outdir, speakers=speakers, unseen=unseen, sentences=sentences,
                            seed=seed, small=small, fps=fps, augment=augment, force=force,
-                           progress=(lambda stage, d, t: cb(d, t)) if cb else None)
+                           progress=_stage_progress(cb))
     if not quiet:
         typer.echo(f"wrote {out}")
 
@@ -282,12 +291,11 @@ def corpus_from_videos_cmd(
     3D-MEAD was made."""
     from stylespeaker.model.corpus.from_videos import corpus_from_videos
 
-    if not 0 < fps <= 1000:
-        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
+    check_fps(fps)
     with _progress(quiet, "reconstructing clips") as cb:
         out = corpus_from_videos(video_dir, outdir, fps=fps, force=force,
                                  device=resolve_device(device),
-                                 progress=(lambda stage, d, t: cb(d, t)) if cb else None)
+                                 progress=_stage_progress(cb))
     if not quiet:
         typer.echo(f"wrote {out}")
 
