@@ -1,0 +1,800 @@
+"""Training loop of StyleSpeaker (paper §3.4; ``docs/training.md``).
+
+    best = train("corpus/", "runs/default", TrainConfig(epochs=50))        # → runs/default/best
+    best = train("corpus/", "runs/default", "train.json", resume=True)     # continue a run
+    torchrun --nproc_per_node 2 -m stylespeaker.model.train corpus/ -o runs/ddp   # DDP (gloo)
+
+Output folder ``out_dir``:
+
+- ``best/``, ``last/``: checkpoint directories (``model.checkpoint``); ``best`` has the best
+  validation ``best_metric`` so far, ``last`` the end of the latest epoch.
+- ``train_state.safetensors`` (+ ``train_state.json``): everything needed to resume — current
+  weights, W_l and μ, Adam's moments, RNG state, epoch / step / lr / best — saved at every
+  epoch end and every ``save_every_steps`` optimiser steps.
+- ``train_log.jsonl``: one JSON object per line (``start``, ``step``, ``epoch``, ``resume``,
+  ``end`` events). ``train_config.json``: the TrainConfig used.
+
+Each training item is a target sentence of a training speaker (cropped to ``max_frames``
+frames at a random offset), its audio, and the motion of **another** train sentence of the same
+speaker as the style reference (cropped to ``max_reference_frames``). Every random choice
+(order, crops, references, dropout) is drawn from generators seeded by (seed, epoch, step or
+item), so a run is a pure function of its config and data: the same seed gives the same weights
+on the same machine, and a run resumed from a saved state continues exactly as if it had never
+stopped (tested bitwise on CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+from ..reconstruction.errors import InputError
+from ..reconstruction.fileio import atomic_path
+from .checkpoint import (
+    load_optimizer_tensors,
+    load_train_state,
+    optimizer_tensors,
+    save_checkpoint,
+    save_train_state,
+)
+from .config import ConfigError, ModelConfig, _build
+from .datasets import DatasetIndex, SequenceInfo, open_dataset
+from .losses import StyleSpeakerCriterion, StyleSpeakerLoss, reconstruction_loss, trend_loss
+from .network import StyleSpeaker
+
+LOG = "train_log.jsonl"
+CONFIG_COPY = "train_config.json"
+BEST_METRICS = ("val_rec", "val_lve_mm", "val_lve_tf_mm")
+RESUME_FREE = ("epochs", "save_every_steps", "log_every_steps", "num_threads")
+"""TrainConfig fields that may change when a run is resumed."""
+
+
+# ─────────────────────────────────── configuration ───────────────────────────────────
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (besides the data).
+
+    Attributes:
+        epochs: passes over the training split (paper: 50).
+        lr: Adam learning rate (paper: 1e-4). lr_decay_epoch, lr_decay_factor: from epoch
+            ``lr_decay_epoch`` + 1 on, lr × factor (paper: × 0.25 after epoch 40).
+        batch_size: sequences per optimiser step (per process under DDP), padded.
+        seed: seeds the model initialisation and every random choice of the loop.
+        max_frames: crop of each target sequence (frames at the corpus fps, random offset);
+            None = whole sequences. max_reference_frames: crop of the reference motion
+            (None = same as ``max_frames``).
+        grad_clip: max gradient L2 norm (None = no clipping; the paper does not clip).
+        loss: the loss weights and hyper-parameters (:class:`StyleSpeakerLoss`).
+        model: the :class:`ModelConfig`; ``mesh.num_vertices`` and ``mesh.fps`` are taken
+            from the data, ``mesh.motion_scale`` from the data unless ``motion_scale`` is set.
+        motion_scale: data units per normalised motion unit; None = RMS of the training motion.
+        val_every: validate every n epochs (1 = each epoch; the last epoch always).
+        best_metric: ``val_rec`` (teacher-forced normalised L_rec), ``val_lve_tf_mm``
+            (teacher-forced lip vertex error) or ``val_lve_mm`` (closed-loop, autoregressive
+            generation: slower).
+        val_closed_loop: also report the closed-loop ``val_lve_mm`` each validation.
+        save_every_steps: also save the resume state every n optimiser steps (0 = only at
+            epoch ends).
+        log_every_steps: a ``step`` record in the log every n steps.
+        num_threads: ``torch.set_num_threads`` for the run (None = leave as is).
+    """
+
+    epochs: int = 50
+    lr: float = 1e-4
+    lr_decay_epoch: int = 40
+    lr_decay_factor: float = 0.25
+    batch_size: int = 8
+    seed: int = 0
+    max_frames: int | None = 90
+    max_reference_frames: int | None = None
+    grad_clip: float | None = None
+    loss: StyleSpeakerLoss = field(default_factory=StyleSpeakerLoss)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    motion_scale: float | None = None
+    val_every: int = 1
+    best_metric: str = "val_rec"
+    val_closed_loop: bool = False
+    save_every_steps: int = 100
+    log_every_steps: int = 10
+    num_threads: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready nested dict (round-trips through :meth:`from_dict`)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "<train config>") -> TrainConfig:
+        """Strict: unknown keys (also inside ``loss`` and ``model``) and wrong types raise
+        :class:`~stylespeaker.model.config.ConfigError` (an InputError)."""
+        cfg = _build(cls, data, "", source)
+        cfg.validate(source)
+        return cfg
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> TrainConfig:
+        """Read a JSON config file (only the keys it changes)."""
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise InputError(p, "config file not found") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(p, f"not valid JSON ({' '.join(str(e).split())})") from None
+        return cls.from_dict(data, source=str(p))
+
+    def validate(self, source: str = "<train config>") -> None:
+        """Raise ConfigError on values types cannot rule out."""
+        checks = [
+            (self.epochs >= 1, "epochs must be >= 1"),
+            (self.lr > 0 and self.lr_decay_factor > 0, "lr and lr_decay_factor must be > 0"),
+            (self.batch_size >= 1, "batch_size must be >= 1"),
+            (self.max_frames is None or self.max_frames >= 2, "max_frames must be >= 2"),
+            (self.max_reference_frames is None or self.max_reference_frames >= 1,
+             "max_reference_frames must be >= 1"),
+            (self.grad_clip is None or self.grad_clip > 0, "grad_clip must be > 0"),
+            (self.motion_scale is None or self.motion_scale > 0, "motion_scale must be > 0"),
+            (self.val_every >= 1, "val_every must be >= 1"),
+            (self.best_metric in BEST_METRICS,
+             f"best_metric must be one of {', '.join(BEST_METRICS)}"),
+            (self.save_every_steps >= 0 and self.log_every_steps >= 1,
+             "save_every_steps >= 0 and log_every_steps >= 1"),
+            (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
+        ]
+        for ok, problem in checks:
+            if not ok:
+                raise ConfigError(source, problem)
+        try:
+            self.loss.validate()
+        except ValueError as e:
+            raise ConfigError(source, str(e)) from None
+        self.model.validate(source)
+
+
+@dataclass
+class TrainProgress:
+    """What the ``progress`` callback receives after every optimiser step.
+
+    Attributes:
+        epoch: 1-based current epoch. epochs: total. step: 1-based step within the epoch.
+        steps_per_epoch: optimiser steps per epoch. global_step: steps done since the start
+            of the run (resumed runs included). total_steps: epochs × steps_per_epoch.
+        loss: L_total of this step. lr: current learning rate.
+        elapsed_s: wall time of this process so far. eta_s: estimated seconds to the end
+            (from the speed of this process, validation included).
+        sequences_per_s: training sequences per second (all processes) in this process's run.
+    """
+
+    epoch: int
+    epochs: int
+    step: int
+    steps_per_epoch: int
+    global_step: int
+    total_steps: int
+    loss: float
+    lr: float
+    elapsed_s: float
+    eta_s: float
+    sequences_per_s: float
+
+
+# ─────────────────────────────────── distributed helpers ───────────────────────────────────
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    owned: bool = False        # we initialised the process group (and destroy it)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def all_sum(self, *tensors: Tensor) -> None:
+        if self.world > 1:
+            for t in tensors:
+                dist.all_reduce(t, op=dist.ReduceOp.SUM)
+
+
+def _setup_distributed(device: torch.device) -> _Dist:
+    """DDP when torchrun's env vars say WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist()
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    owned = False
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        owned = True
+    return _Dist(rank=rank, world=world, local_rank=local, owned=owned)
+
+
+def _pick_device(device: str) -> torch.device:
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise InputError("--device", f"unknown device {device!r} (auto, cpu or cuda)")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device", "CUDA is not available on this machine")
+    return torch.device(device)
+
+
+# ─────────────────────────────────── data ───────────────────────────────────
+
+
+def _rng(*key: int) -> np.random.Generator:
+    """A generator that depends only on ``key`` (seed, epoch, item or step …)."""
+    return np.random.default_rng([int(k) & 0xFFFFFFFF for k in key])
+
+
+def _torch_seed(*key: int) -> int:
+    return int(np.random.SeedSequence([int(k) & 0xFFFFFFFF for k in key]).generate_state(1)[0])
+
+
+@dataclass
+class _Item:
+    motion: np.ndarray       # (T, V, 3) float32
+    audio: np.ndarray        # (N,) float32
+    template: np.ndarray     # (V, 3)
+    reference: np.ndarray    # (T_r, V, 3)
+    speaker: int
+
+
+class _Loader:
+    """Loads and crops training items (from disk each time: nothing is cached, so memory stays
+    flat for any corpus size; a sequence is two small file reads)."""
+
+    def __init__(self, index: DatasetIndex, fps: float, sample_rate: int) -> None:
+        self.index, self.fps, self.sr = index, fps, sample_rate
+        self.onehot = {s: i for i, s in enumerate(index.train_subjects)}
+        train = index.split("train")
+        self.by_speaker: dict[str, list[SequenceInfo]] = {}
+        for s in train:
+            self.by_speaker.setdefault(s.subject, []).append(s)
+
+    def motion(self, info: SequenceInfo) -> tuple[np.ndarray, np.ndarray]:
+        smp = self.index.load(info, self.sr)
+        return smp.motion.astype(np.float32), smp.audio
+
+    def reference_for(self, info: SequenceInfo, rng: np.random.Generator | None
+                      ) -> SequenceInfo:
+        """Another train sentence of the same speaker (random, or the first when rng is None);
+        the sentence itself only when the speaker has no other."""
+        pool = [s for s in self.by_speaker.get(info.subject, []) if s.id != info.id]
+        if not pool:
+            return info
+        return pool[int(rng.integers(len(pool)))] if rng is not None else pool[0]
+
+    def item(self, info: SequenceInfo, ref: SequenceInfo, max_frames: int | None,
+             max_ref: int | None, rng: np.random.Generator | None) -> _Item:
+        motion, audio = self.motion(info)
+        rmotion = motion if ref.id == info.id else self.motion(ref)[0]
+        t0 = 0
+        if max_frames is not None and motion.shape[0] > max_frames:
+            t0 = int(rng.integers(motion.shape[0] - max_frames + 1)) if rng is not None else 0
+            motion = motion[t0: t0 + max_frames]
+        s0 = int(round(t0 * self.sr / self.fps))
+        n = int(round(motion.shape[0] * self.sr / self.fps))
+        audio = audio[s0: s0 + n]
+        if audio.shape[0] < 1:
+            audio = np.zeros(1, np.float32)
+        if max_ref is not None and rmotion.shape[0] > max_ref:
+            r0 = int(rng.integers(rmotion.shape[0] - max_ref + 1)) if rng is not None else 0
+            rmotion = rmotion[r0: r0 + max_ref]
+        return _Item(motion=motion, audio=audio, template=self.index.templates[info.subject],
+                     reference=rmotion, speaker=self.onehot.get(info.subject, 0))
+
+
+def _collate(items: Sequence[_Item], device: torch.device) -> dict[str, Tensor]:
+    """Pad at the end: audio (B, N), target (B, T, V, 3), reference (B, T_r, V, 3), lengths."""
+    B = len(items)
+    V = items[0].motion.shape[1]
+    T = max(i.motion.shape[0] for i in items)
+    Tr = max(i.reference.shape[0] for i in items)
+    N = max(i.audio.shape[0] for i in items)
+    audio = np.zeros((B, N), np.float32)
+    target = np.zeros((B, T, V, 3), np.float32)
+    ref = np.zeros((B, Tr, V, 3), np.float32)
+    for b, it in enumerate(items):
+        audio[b, : it.audio.shape[0]] = it.audio
+        target[b, : it.motion.shape[0]] = it.motion
+        ref[b, : it.reference.shape[0]] = it.reference
+
+    def lens(xs: list[int]) -> Tensor:
+        return torch.tensor(xs, dtype=torch.long, device=device)
+    return {
+        "audio": torch.from_numpy(audio).to(device),
+        "target": torch.from_numpy(target).to(device),
+        "reference": torch.from_numpy(ref).to(device),
+        "template": torch.from_numpy(np.stack([i.template for i in items])).to(device),
+        "audio_lengths": lens([i.audio.shape[0] for i in items]),
+        "frame_lengths": lens([i.motion.shape[0] for i in items]),
+        "reference_lengths": lens([i.reference.shape[0] for i in items]),
+        "speaker": lens([i.speaker for i in items]),
+    }
+
+
+def motion_rms(index: DatasetIndex, seqs: Sequence[SequenceInfo]) -> float:
+    """RMS over all coordinates of vertices − template over the given sequences (data units):
+    the default ``mesh.motion_scale``."""
+    total, count = 0.0, 0
+    for s in seqs:
+        m = index.load(s).motion.astype(np.float64)
+        total += float(np.square(m).sum())
+        count += m.size
+    if count == 0 or total <= 0:
+        raise InputError(index.root, "the training motion is all zero (cannot normalise)")
+    return math.sqrt(total / count)
+
+
+def _lip_indices(index: DatasetIndex) -> tuple[np.ndarray | None, str]:
+    """Lip vertices of the data's face model (ours), else None = all vertices."""
+    fm_id = _face_model_id(index)
+    from ..reconstruction.face_model import MODEL_ID, build_face_model_arrays
+    if fm_id == MODEL_ID:
+        regions = build_face_model_arrays().regions
+        if int(regions["face"].shape[0]) == index.num_vertices:
+            return regions["lips"], "lips"
+    return None, "all vertices"
+
+
+def _face_model_id(index: DatasetIndex) -> str:
+    fm = (index.metadata or {}).get("face_model")
+    if isinstance(fm, dict) and isinstance(fm.get("id"), str):
+        return str(fm["id"])
+    return f"{index.kind}-v{index.num_vertices}"
+
+
+# ─────────────────────────────────── model + criterion ───────────────────────────────────
+
+
+class _TrainModule(nn.Module):
+    """The network and the criterion in one module, so DDP reduces W_l's gradient too."""
+
+    def __init__(self, model: StyleSpeaker, criterion: StyleSpeakerCriterion) -> None:
+        super().__init__()
+        self.model, self.criterion = model, criterion
+
+    def forward(self, b: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+        out = self.model(b["audio"], b["template"], b["reference"], target_motion=b["target"],
+                         audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
+                         reference_lengths=b["reference_lengths"])
+        total, terms = self.criterion(out, b["target"], b["speaker"],
+                                      self.model.config.mesh.motion_scale)
+        return total, terms, out.speaker_style.detach()
+
+
+def _lr_at(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of 0-based ``epoch`` (× factor once ``epoch >= lr_decay_epoch``)."""
+    return cfg.lr * (cfg.lr_decay_factor if epoch >= cfg.lr_decay_epoch else 1.0)
+
+
+def _data_fingerprint(seqs: Sequence[SequenceInfo]) -> str:
+    h = hashlib.sha256()
+    for s in seqs:
+        h.update(f"{s.id}:{s.subject}:{s.frames};".encode())
+    return h.hexdigest()[:16]
+
+
+@torch.no_grad()
+def _validate(model: StyleSpeaker, loader: _Loader, seqs: Sequence[SequenceInfo],
+              cfg: TrainConfig, device: torch.device, lips: np.ndarray | None,
+              unit_factor: float) -> dict[str, float]:
+    """Teacher-forced val_rec / val_trend / val_lve_tf_mm (+ closed-loop val_lve_mm).
+
+    Reference of each val sequence: the speaker's first train sentence (the Test-A protocol),
+    cropped to ``max_reference_frames`` from its start; targets are whole sequences.
+    """
+    if not seqs:
+        return {}
+    model.eval()
+    scale = model.config.mesh.motion_scale
+    max_ref = cfg.max_reference_frames or cfg.max_frames
+    lip = None if lips is None else torch.as_tensor(lips, device=device)
+    rec_sum = tre_sum = lve_tf = lve_cl = 0.0
+    frames = 0
+    need_cl = cfg.val_closed_loop or cfg.best_metric == "val_lve_mm"
+    for i in range(0, len(seqs), cfg.batch_size):
+        chunk = seqs[i: i + cfg.batch_size]
+        items = [loader.item(s, loader.reference_for(s, None), None, max_ref, None)
+                 for s in chunk]
+        b = _collate(items, device)
+        out = model(b["audio"], b["template"], b["reference"], target_motion=b["target"],
+                    audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
+                    reference_lengths=b["reference_lengths"])
+        mask = out.frame_mask
+        n = int(mask.sum())
+        rec_sum += float(reconstruction_loss(out.displacement, b["target"], mask, scale)) * n
+        tre_sum += float(trend_loss(out.displacement, b["target"], mask, scale,
+                                    cfg.loss.trend_orders)) * n
+        lve_tf += _lve_sum(out.displacement, b["target"], mask, lip) * unit_factor
+        if need_cl:
+            gen = model.generate(b["audio"], b["template"], b["reference"],
+                                 audio_lengths=b["audio_lengths"],
+                                 frame_lengths=b["frame_lengths"],
+                                 num_frames=b["target"].shape[1],
+                                 reference_lengths=b["reference_lengths"])
+            lve_cl += _lve_sum(gen.displacement, b["target"], mask, lip) * unit_factor
+        frames += n
+    res = {"val_rec": rec_sum / frames, "val_trend": tre_sum / frames,
+           "val_lve_tf_mm": lve_tf / frames}
+    if need_cl:
+        res["val_lve_mm"] = lve_cl / frames
+    return res
+
+
+def _lve_sum(pred: Tensor, target: Tensor, mask: Tensor, lip: Tensor | None) -> float:
+    """Σ over valid frames of max over lip vertices of ‖pred − target‖₂ (data units)."""
+    d = (pred - target).norm(dim=-1)                                   # (B, T, V)
+    if lip is not None:
+        d = d[:, :, lip]
+    return float((d.amax(-1) * mask.to(d.dtype)).sum())
+
+
+# ─────────────────────────────────── the loop ───────────────────────────────────
+
+
+def train(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+          config: TrainConfig | str | os.PathLike[str] | None = None, resume: bool = False,
+          device: str = "auto", progress: Callable[[TrainProgress], None] | None = None,
+          log: Callable[[dict[str, Any]], None] | None = None, *, dataset: str = "auto",
+          force: bool = False) -> Path:
+    """Train StyleSpeaker on a corpus; returns ``out_dir/best`` (a checkpoint directory).
+
+    Args:
+        data_dir: a corpus folder (``open_dataset``; ``dataset`` gives the kind).
+        out_dir: the run folder (see the module docstring). It must not exist unless
+            ``resume`` (continue the run saved there) or ``force`` (start over: removed).
+        config: a :class:`TrainConfig`, a JSON file, or None (defaults). With ``resume`` the
+            saved run's config is used; a given config may differ only in ``epochs``,
+            ``save_every_steps``, ``log_every_steps`` and ``num_threads``.
+        device: ``auto`` (CUDA if available), ``cpu`` or ``cuda``.
+        progress: called after every optimiser step with a :class:`TrainProgress` (rank 0).
+        log: called with every record written to ``train_log.jsonl`` (rank 0).
+    Under torchrun (WORLD_SIZE > 1) every process runs this function: the training split is
+    sharded with a DistributedSampler, gradients and style-centre updates are averaged, and
+    only rank 0 writes.
+    Raises:
+        InputError: bad data, config, output folder or resume state (one line).
+    """
+    dev = _pick_device(device)
+    dd = _setup_distributed(dev)
+    if dev.type == "cuda" and dd.world > 1:
+        dev = torch.device("cuda", dd.local_rank)
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    prev_threads = torch.get_num_threads()
+    try:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        return _train(Path(data_dir), Path(out_dir), config, resume, dev, dd, progress, log,
+                      dataset, force)
+    finally:
+        torch.use_deterministic_algorithms(prev_det)
+        torch.set_num_threads(prev_threads)
+        if dd.owned and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[str] | None,
+           resume: bool, dev: torch.device, dd: _Dist,
+           progress: Callable[[TrainProgress], None] | None,
+           log: Callable[[dict[str, Any]], None] | None, dataset: str, force: bool) -> Path:
+    t_start = time.perf_counter()
+    if config is None:
+        cfg = TrainConfig()
+    elif isinstance(config, TrainConfig):
+        cfg = config
+        cfg.validate()
+    else:
+        cfg = TrainConfig.from_file(config)
+    state: dict[str, Tensor] | None = None
+    info: dict[str, Any] = {}
+    if resume:
+        tensors, info = load_train_state(out)
+        saved = TrainConfig.from_dict(info["config"], source=str(out / "train_state.json"))
+        if config is not None:
+            a, b = saved.to_dict(), cfg.to_dict()
+            for k in a:
+                if k not in RESUME_FREE and a[k] != b[k]:
+                    raise InputError(out, f"config key {k!r} differs from the run being "
+                                          "resumed (only epochs and logging may change)")
+            for k in RESUME_FREE:
+                setattr(saved, k, getattr(cfg, k))
+        cfg, state = saved, tensors
+    elif out.exists() and any(out.iterdir()):
+        if not force:
+            raise InputError(out, "output exists (use --resume to continue it or --force to "
+                                  "start over)")
+        if dd.main:
+            shutil.rmtree(out)
+        dd.barrier()
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+
+    index = open_dataset(data_dir, dataset)
+    train_seqs = index.split("train")
+    val_seqs = index.split("val")
+    if not train_seqs:
+        raise InputError(data_dir, "no training sequences (split 'train' is empty)")
+    speakers = list(index.train_subjects)
+    missing = sorted({s.subject for s in train_seqs} - set(speakers))
+    if missing:
+        raise InputError(data_dir, f"training subject {missing[0]!r} is not in the one-hot "
+                                   "speaker order")
+    fingerprint = _data_fingerprint(train_seqs)
+    if resume and info.get("data") != fingerprint:
+        raise InputError(data_dir, "these are not the training data of the run being resumed")
+
+    # model config from the data
+    mcfg = ModelConfig.from_dict(cfg.model.to_dict())
+    mcfg.mesh.num_vertices = index.num_vertices
+    mcfg.mesh.fps = float(index.fps)
+    if resume:
+        mcfg.mesh.motion_scale = float(info["motion_scale"])
+    elif cfg.motion_scale is not None:
+        mcfg.mesh.motion_scale = float(cfg.motion_scale)
+    else:
+        mcfg.mesh.motion_scale = motion_rms(index, train_seqs)
+    mcfg.validate(str(data_dir))
+    face_model_id = _face_model_id(index)
+    units = index.units
+    unit_factor = 1000.0 if units == "m" else 1.0
+    lips, lip_region = _lip_indices(index)
+
+    torch.manual_seed(cfg.seed)
+    model = StyleSpeaker(mcfg)
+    criterion = StyleSpeakerCriterion(cfg.loss, model.audio_encoder.output_dim,
+                                      mcfg.decoder.d_model, len(speakers), mcfg.style.d_s,
+                                      seed=cfg.seed)
+    module = _TrainModule(model, criterion).to(dev)
+    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+
+    start_epoch, skip_batches, global_step = 0, 0, 0
+    best_value, best_epoch = math.inf, 0
+    acc: dict[str, float] = {}
+    elapsed_before = 0.0
+    if state is not None:
+        module.load_state_dict({k[len("module."):]: v for k, v in state.items()
+                                if k.startswith("module.")}, strict=True)
+        module.to(dev)
+        load_optimizer_tensors(opt, state)
+        if "rng.torch" in state:
+            torch.set_rng_state(state["rng.torch"].to(torch.uint8))
+        start_epoch = int(info["epoch"])
+        skip_batches = int(info["batch_in_epoch"])
+        global_step = int(info["global_step"])
+        best_value = float(info["best_value"]) if info.get("best_value") is not None \
+            else math.inf
+        best_epoch = int(info.get("best_epoch", 0))
+        acc = {k: float(v) for k, v in info.get("epoch_sums", {}).items()}
+        elapsed_before = float(info.get("elapsed_s", 0.0))
+        if skip_batches and int(info.get("world_size", 1)) != dd.world:
+            raise InputError(out, f"the run was saved mid-epoch with {info.get('world_size')} "
+                                  f"processes; resume it with the same number")
+    net: nn.Module = module
+    if dd.world > 1:
+        net = nn.parallel.DistributedDataParallel(
+            module, device_ids=[dev.index] if dev.type == "cuda" else None,
+            broadcast_buffers=False, find_unused_parameters=cfg.loss.detach_target_style)
+
+    loader = _Loader(index, float(index.fps), index.sample_rate)
+    sampler = torch.utils.data.DistributedSampler(
+        range(len(train_seqs)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
+        seed=cfg.seed, drop_last=False)
+    per_rank = len(sampler)
+    steps_per_epoch = math.ceil(per_rank / cfg.batch_size)
+    total_steps = cfg.epochs * steps_per_epoch
+    max_ref = cfg.max_reference_frames or cfg.max_frames
+
+    logf = out / LOG
+
+    def record(rec: dict[str, Any]) -> None:
+        if not dd.main:
+            return
+        rec = {"time": round(time.time(), 3), **rec}
+        with open(logf, "a", encoding="utf-8") as f:
+            f.write(json.dumps(rec, allow_nan=True) + "\n")
+        if log is not None:
+            log(rec)
+
+    def save_state(epoch: int, batch_in_epoch: int) -> None:
+        if not dd.main:
+            return
+        tensors = {f"module.{k}": v for k, v in module.state_dict().items()}
+        tensors.update(optimizer_tensors(opt))
+        tensors["rng.torch"] = torch.get_rng_state()
+        save_train_state(out, tensors, {
+            "epoch": epoch, "batch_in_epoch": batch_in_epoch, "global_step": global_step,
+            "lr": opt.param_groups[0]["lr"], "lr_schedule": {
+                "base": cfg.lr, "decay_epoch": cfg.lr_decay_epoch,
+                "factor": cfg.lr_decay_factor, "epoch": epoch},
+            "best_metric": cfg.best_metric,
+            "best_value": None if math.isinf(best_value) else best_value,
+            "best_epoch": best_epoch, "epoch_sums": acc, "motion_scale": mcfg.mesh.motion_scale,
+            "config": cfg.to_dict(), "data": fingerprint, "world_size": dd.world,
+            "elapsed_s": elapsed_before + time.perf_counter() - t_start})
+
+    if dd.main:
+        out.mkdir(parents=True, exist_ok=True)
+        with atomic_path(out / CONFIG_COPY, force=True) as tmp:
+            tmp.write_text(json.dumps(cfg.to_dict(), indent=1) + "\n", encoding="utf-8")
+    dd.barrier()
+    common = {"epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch,
+              "world_size": dd.world, "batch_size": cfg.batch_size}
+    if resume:
+        record({"event": "resume", "epoch": start_epoch + 1, "batch_in_epoch": skip_batches,
+                "global_step": global_step, **common})
+    else:
+        record({"event": "start", "data": str(data_dir), "train_sequences": len(train_seqs),
+                "val_sequences": len(val_seqs), "speakers": speakers,
+                "motion_scale": mcfg.mesh.motion_scale, "units": units,
+                "lve_region": lip_region, "parameters": sum(p.numel() for p in
+                                                            model.parameters()),
+                "device": str(dev), "threads": torch.get_num_threads(), **common})
+
+    run_steps, run_seqs = 0, 0
+    train_time = 0.0
+    result = out / "best"
+    keys = ("total", "rec", "trend", "style", "style_pred", "style_centre", "lcon",
+            "lcon_contrast", "lcon_l1")
+    reduce = (lambda s, c: dd.all_sum(s, c)) if dd.world > 1 else None
+    for epoch in range(start_epoch, cfg.epochs):
+        lr = _lr_at(cfg, epoch)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        sampler.set_epoch(epoch)
+        order = list(sampler)
+        batches = [order[i: i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
+        if epoch != start_epoch or not skip_batches:
+            acc = {}
+        first = skip_batches if epoch == start_epoch else 0
+        for bi in range(first, len(batches)):
+            t0 = time.perf_counter()
+            module.train()
+            items = []
+            for j in batches[bi]:
+                s = train_seqs[j]
+                rng = _rng(cfg.seed, epoch, j)
+                items.append(loader.item(s, loader.reference_for(s, rng), cfg.max_frames,
+                                         max_ref, rng))
+            b = _collate(items, dev)
+            torch.manual_seed(_torch_seed(cfg.seed, epoch, bi, dd.rank, 7))   # dropout
+            total, terms, s_r = net(b)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            if cfg.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
+            opt.step()
+            criterion.update_centres(s_r, b["speaker"], reduce=reduce)
+            global_step += 1
+            run_steps += 1
+            nb = len(batches[bi])
+            run_seqs += nb * dd.world
+            vals = {"total": float(total.detach()), **{k: float(v) for k, v in terms.items()}}
+            if not all(math.isfinite(v) for v in vals.values()):
+                raise InputError(out, f"training diverged at epoch {epoch + 1} step {bi + 1} "
+                                      f"(non-finite loss {vals})")
+            for k in keys:
+                acc[k] = acc.get(k, 0.0) + vals[k] * nb
+            acc["n"] = acc.get("n", 0.0) + nb
+            train_time += time.perf_counter() - t0
+            elapsed = time.perf_counter() - t_start
+            done_total = global_step
+            rate = elapsed / max(run_steps, 1)
+            eta = rate * (total_steps - done_total)
+            if global_step % cfg.log_every_steps == 0:
+                record({"event": "step", "epoch": epoch + 1, "step": bi + 1,
+                        "global_step": global_step, "lr": lr,
+                        **{k: round(v, 6) for k, v in vals.items()}})
+            if progress is not None and dd.main:
+                progress(TrainProgress(epoch=epoch + 1, epochs=cfg.epochs, step=bi + 1,
+                                       steps_per_epoch=len(batches), global_step=global_step,
+                                       total_steps=total_steps, loss=vals["total"], lr=lr,
+                                       elapsed_s=elapsed, eta_s=eta,
+                                       sequences_per_s=run_seqs / max(train_time, 1e-9)))
+            if cfg.save_every_steps and global_step % cfg.save_every_steps == 0 \
+                    and bi + 1 < len(batches):
+                save_state(epoch, bi + 1)
+        # epoch end: reduce the training sums, validate, save
+        sums = torch.tensor([acc.get(k, 0.0) for k in (*keys, "n")], dtype=torch.float64)
+        dd.all_sum(sums)
+        n = max(float(sums[-1]), 1.0)
+        train_means = {f"train_{k}": float(v) / n for k, v in zip(keys, sums[:-1], strict=True)}
+        metrics: dict[str, Any] = {"epoch": epoch + 1, "global_step": global_step, "lr": lr,
+                                   **train_means}
+        last_epoch = epoch + 1 == cfg.epochs
+        if dd.main and val_seqs and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
+            metrics.update(_validate(model, loader, val_seqs, cfg, dev, lips, unit_factor))
+        metric = metrics.get(cfg.best_metric, metrics["train_rec"] if not val_seqs else None)
+        is_best = False
+        if dd.main and metric is not None and metric < best_value:
+            best_value, best_epoch, is_best = float(metric), epoch + 1, True
+        if dd.main:
+            metrics.update({"best_metric": cfg.best_metric, "best_value": best_value,
+                            "best_epoch": best_epoch,
+                            "train_sequences_per_s": run_seqs / max(train_time, 1e-9)})
+            summary = {"epoch": epoch + 1, "epochs": cfg.epochs, "global_step": global_step,
+                       "data": index.root.name, "seed": cfg.seed, "world_size": dd.world,
+                       "config": cfg.to_dict()}
+            kwargs = {"face_model_id": face_model_id, "units": units, "speakers": speakers,
+                      "centres": criterion.centres, "metrics": metrics, "training": summary}
+            save_checkpoint(out / "last", model, **kwargs)
+            if is_best:
+                save_checkpoint(out / "best", model, **kwargs)
+            acc = {}
+            save_state(epoch + 1, 0)
+            record({"event": "epoch", **{k: (round(v, 6) if isinstance(v, float) else v)
+                                         for k, v in metrics.items()}})
+        dd.barrier()
+        # a run without validation data keeps `best` = the lowest training L_rec
+    if dd.main:
+        record({"event": "end", "global_step": global_step, "best_epoch": best_epoch,
+                "best_value": best_value, "wall_s": round(time.perf_counter() - t_start, 3),
+                "train_s": round(train_time, 3),
+                "train_sequences_per_s": run_seqs / max(train_time, 1e-9)})
+    dd.barrier()
+    return result
+
+
+# ─────────────────────────────────── command line (torchrun) ───────────────────────────────────
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m stylespeaker.model.train DATA -o OUT [--config F] [--resume]`` — also the
+    entry point for ``torchrun --nproc_per_node N -m stylespeaker.model.train …``."""
+    p = argparse.ArgumentParser(prog="python -m stylespeaker.model.train")
+    p.add_argument("data")
+    p.add_argument("-o", "--out", required=True)
+    p.add_argument("--config")
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--force", action="store_true")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--dataset", default="auto")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+
+    def show(pr: TrainProgress) -> None:
+        if not a.quiet and (pr.step == pr.steps_per_epoch or pr.global_step % 10 == 0):
+            print(f"epoch {pr.epoch}/{pr.epochs} step {pr.step}/{pr.steps_per_epoch} "
+                  f"loss {pr.loss:.4f} {pr.sequences_per_s:.1f} seq/s eta {pr.eta_s:.0f} s",
+                  file=sys.stderr, flush=True)
+
+    try:
+        best = train(a.data, a.out, a.config, resume=a.resume, device=a.device, progress=show,
+                     dataset=a.dataset, force=a.force)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    if int(os.environ.get("RANK", "0")) == 0 and not a.quiet:
+        print(best)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+__all__ = ["TrainConfig", "TrainProgress", "main", "motion_rms", "train"]
