@@ -234,6 +234,107 @@ def demo(
             typer.echo(f"{kind}: {p}")
 
 
+def default_checkpoint() -> Path:
+    """The checkpoint shipped inside the package (``model/assets/default``)."""
+    from importlib import resources
+
+    ref = resources.files("stylespeaker.model") / "assets" / "default"
+    path = Path(str(ref))
+    if not (path / "model.safetensors").is_file():
+        raise InputError("--checkpoint", "no default checkpoint is shipped in this version yet; "
+                         "pass --checkpoint CKPT_DIR (train one with `stylespeaker train`)")
+    return path
+
+
+CheckpointOpt = Annotated[Path | None, typer.Option(
+    "--checkpoint", help="Checkpoint directory (default: the one shipped in the package).")]
+DatasetOpt = Annotated[str, typer.Option(
+    "--dataset", help="auto (metadata.json) | synthetic | vocaset | biwi | generic.")]
+
+
+@app.command(epilog="Examples:\n\n  stylespeaker train data/synth -o runs/default\n\n"
+             "  stylespeaker train data/synth -o runs/default --resume   # after a stop\n\n"
+             "  torchrun --nproc_per_node 2 -m stylespeaker.model.train data/synth -o runs/ddp")
+@cli_errors
+def train(
+    data_dir: Annotated[Path, typer.Argument(help="A corpus (metadata.json, or FaceFormer "
+                                             "layout with --dataset).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Training folder: best/, "
+                                         "last/, train_log.jsonl, resume state.")],
+    config: Annotated[Path | None, typer.Option("--config", help="TrainConfig JSON (unknown "
+                                                "keys are refused).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue a stopped run where it "
+                                         "left off.")] = False,
+    dataset: DatasetOpt = "auto",
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Train StyleSpeaker (seeded, resumable, validation each epoch, best checkpoint kept)."""
+    from stylespeaker.model.train import train as run_training
+
+    if config is not None and not config.is_file():
+        raise InputError(config, "file not found")
+    with _progress(quiet, "training") as cb:
+        def on_step(p) -> None:
+            if cb:
+                cb(p.global_step, p.total_steps)
+
+        best = run_training(data_dir, output, config=config, resume=resume,
+                            device=resolve_device(device), progress=on_step, dataset=dataset,
+                            force=force)
+    if not quiet:
+        typer.echo(f"best checkpoint: {best}")
+
+
+@app.command(epilog="Examples:\n\n  stylespeaker evaluate data/synth --split test-b\n\n"
+             "  stylespeaker evaluate data/synth --checkpoint runs/default/best --json "
+             "-o metrics.json")
+@cli_errors
+def evaluate(
+    data_dir: Annotated[Path, typer.Argument(help="A corpus with test splits.")],
+    split: Annotated[str, typer.Option("--split", help="test-a (seen speakers) | test-b "
+                                       "(unseen) | val.")] = "test-a",
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Write the metrics "
+                                                "JSON here.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a "
+                                           "table.")] = False,
+    checkpoint: CheckpointOpt = None,
+    dataset: DatasetOpt = "auto",
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Score a checkpoint on a test split with every metric of the contract (LVE, FVE, FDD,
+    FDTW, FFE), using the reference protocol (Test-A: a training sentence of the speaker;
+    Test-B: one fixed sentence per unseen speaker, not scored)."""
+    import json
+
+    from stylespeaker.model.checkpoint import load_checkpoint
+    from stylespeaker.model.datasets import open_dataset
+    from stylespeaker.model.evaluate import evaluate as run_eval
+    from stylespeaker.model.evaluate import metrics_table_markdown, write_metrics
+    from stylespeaker.reconstruction.fileio import check_output
+
+    if split not in ("test-a", "test-b", "val"):
+        raise InputError("--split", f"unknown split {split!r} (use test-a, test-b or val)")
+    if output is not None:
+        check_output(output, force)
+    ckpt_path = checkpoint if checkpoint is not None else default_checkpoint()
+    ckpt = load_checkpoint(ckpt_path)
+    index = open_dataset(data_dir, dataset=dataset)
+    dev = resolve_device(device)
+    with _progress(quiet, f"evaluating {split}") as cb:
+        result = run_eval(ckpt.build_model(dev), index, split, device=dev,
+                          progress=_stage_progress(cb), checkpoint=str(ckpt.path))
+    if output is not None:
+        write_metrics(result, output, force=force)
+    if json_out:
+        typer.echo(json.dumps(result))
+    elif not quiet:
+        typer.echo(metrics_table_markdown([result]))
+
+
 corpus_app = typer.Typer(help="Build training corpora (synthetic, or from talking videos).",
                          no_args_is_help=True)
 app.add_typer(corpus_app, name="corpus")

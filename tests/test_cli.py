@@ -214,3 +214,50 @@ def test_corpus_from_videos_errors(tmp_path):
     one_error_line(runner.invoke(app, ["corpus", "from-videos", str(missing),
                                        str(tmp_path / "o")]), missing)
     assert not (tmp_path / "o").exists()
+
+
+TINY_TRAIN = {
+    "epochs": 1, "batch_size": 4, "max_frames": 24, "save_every_steps": 0,
+    "model": {"audio": {"n_mels": 16, "width": 16, "layers": 1},
+              "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32},
+              "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
+                        "tcn_kernel": 3}},
+}
+
+
+def test_train_then_evaluate(tmp_path):
+    pytest.importorskip("espeakng_loader")
+    import json
+
+    data = tmp_path / "corpus"
+    assert runner.invoke(app, ["corpus", "synth", str(data), "--small", "-q"]).exit_code == 0
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(TINY_TRAIN))
+    run = tmp_path / "run"
+    r = runner.invoke(app, ["train", str(data), "-o", str(run), "--config", str(cfg), "-q",
+                            "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    assert (run / "best" / "model.safetensors").is_file()
+    out = tmp_path / "m.json"
+    r = runner.invoke(app, ["evaluate", str(data), "--checkpoint", str(run / "best"),
+                            "--split", "test-b", "--json", "-o", str(out), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.stdout)
+    assert res["split"] == "test-b" and res["n_sequences"] > 0
+    assert set(res["metrics"]) == {"lve_mm", "lve_sq", "fve_mm", "fdd", "fdd_abs", "fdtw_mm",
+                                   "ffe"}
+    assert json.loads(out.read_text())["metrics"] == res["metrics"]
+    # errors: unknown config key, existing run without --resume/--force, bad split
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"epochz": 1}))
+    one_error_line(runner.invoke(app, ["train", str(data), "-o", str(tmp_path / "r2"),
+                                       "--config", str(bad)]), bad)
+    one_error_line(runner.invoke(app, ["evaluate", str(data), "--checkpoint",
+                                       str(run / "best"), "--split", "test-c"]), "--split")
+
+
+def test_evaluate_missing_checkpoint(tmp_path):
+    missing = tmp_path / "nock"
+    r = runner.invoke(app, ["evaluate", str(tmp_path), "--checkpoint", str(missing)])
+    assert r.exit_code == 1 and r.stderr.startswith("error: ")
+    assert "Traceback" not in r.output
