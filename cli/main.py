@@ -70,8 +70,8 @@ def cli_errors(fn: F) -> F:
         except KeyboardInterrupt:
             typer.echo("error: interrupted", err=True)
             raise typer.Exit(130) from None
-        except (typer.Exit, typer.Abort):
-            raise
+        except (typer.Exit, typer.Abort, typer.BadParameter):
+            raise  # usage errors keep Typer's exit status 2
         except Exception as e:  # noqa: BLE001 - last resort: never a traceback for users
             if os.environ.get("STYLESPEAKER_DEBUG"):
                 raise
@@ -333,6 +333,187 @@ def evaluate(
         typer.echo(json.dumps(result))
     elif not quiet:
         typer.echo(metrics_table_markdown([result]))
+
+
+def _report_batch(result) -> None:
+    """Print a batch's per-file errors (one line each) and exit 1 if there were any."""
+    for w in result.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    for path, problem in result.errors:
+        typer.echo(f"error: {os.fspath(path)}: {problem}", err=True)
+    if result.errors:
+        raise typer.Exit(1)
+
+
+@app.command("extract-style", epilog="Examples:\n\n  stylespeaker extract-style talk.mp4 -o "
+             "talk_style.json\n\n  stylespeaker extract-style a.mp4 b.npz -o me.json --name me"
+             "   # pooled into ONE style\n\n  stylespeaker extract-style --batch videos/ -o "
+             "styles/   # one style per video")
+@cli_errors
+def extract_style_cmd(
+    inputs: Annotated[list[Path] | None, typer.Argument(help="Videos or MeshSequence .npz "
+                                                        "files of ONE speaker.")] = None,
+    output: Annotated[Path, typer.Option("-o", "--output", help="STYLE.json (or a folder "
+                                         "with --batch).")] = Path("style.json"),
+    name: Annotated[str | None, typer.Option("--name", help="Style name.")] = None,
+    batch: Annotated[Path | None, typer.Option("--batch", help="A folder: one style per "
+                                               "video.")] = None,
+    checkpoint: CheckpointOpt = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Extract a speaker's style (S_r, π and neutral face) from reference video(s), no
+    fine-tuning."""
+    from stylespeaker.adapt.extract import extract_style, extract_styles_batch, load_model
+    from stylespeaker.reconstruction.fileio import check_output
+
+    ckpt = checkpoint if checkpoint is not None else default_checkpoint()
+    dev = resolve_device(device)
+    if batch is not None:
+        if inputs:
+            raise InputError(batch, "give either --batch FOLDER or input files, not both")
+        lm = load_model(ckpt, dev)
+        with _progress(quiet, "extracting styles") as cb:
+            result = extract_styles_batch(batch, output, lm, device=dev, force=force,
+                                          progress=_stage_progress(cb))
+        if not quiet:
+            typer.echo(f"wrote {len(result.written)} styles into {output}")
+        _report_batch(result)
+        return
+    if not inputs:
+        raise InputError("INPUT", "give at least one video or .npz (or --batch FOLDER)")
+    check_output(output, force)
+    lm = load_model(ckpt, dev)
+    with _progress(quiet, "extracting style") as cb:
+        style = extract_style(list(inputs), lm, name=name, device=dev,
+                              progress=_stage_progress(cb))
+    style.save(output, force=force)
+    if not quiet:
+        typer.echo(f"wrote {output} ({style.frames} reference frames)")
+
+
+@app.command(epilog="Examples:\n\n  stylespeaker animate speech.wav --style me.json -o out.mp4"
+             "\n\n  stylespeaker animate speech.mp3 --style a.json --style b.json --weights "
+             "0.7,0.3 -o out.glb\n\n  stylespeaker animate --batch speech/ --style me.json -o "
+             "out/ --format csv")
+@cli_errors
+def animate(
+    audio: Annotated[Path | None, typer.Argument(help="Speech audio (wav, flac, ogg, mp3, m4a; "
+                                                 "any rate).")] = None,
+    style: Annotated[list[Path] | None, typer.Option("--style", help="STYLE.json (repeat to "
+                                                     "mix).")] = None,
+    output: Annotated[Path | None, typer.Option("-o", "--output", help="Output file (or "
+                                                "folder with --batch).")] = None,
+    fmt: Annotated[str | None, typer.Option("--format", help="npz|npy|mp4|obj|ply|glb|csv "
+                                            "(default: from the suffix).")] = None,
+    weights: Annotated[str | None, typer.Option("--weights", help="Mixing weights, e.g. "
+                                                "0.7,0.3.")] = None,
+    alpha: Annotated[float, typer.Option("--alpha", help="α of eq. 2 (audio condition "
+                                         "strength).")] = 0.1,
+    fps: Annotated[float | None, typer.Option("--fps", help="Output frame rate (default: "
+                                              "the model's).")] = None,
+    batch: Annotated[Path | None, typer.Option("--batch", help="A folder of audio "
+                                               "files.")] = None,
+    checkpoint: CheckpointOpt = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Animate any speech in a style: the speaker's own neutral face plus predicted motion."""
+    from stylespeaker.adapt.animate import animate as run_animate
+    from stylespeaker.adapt.animate import animate_batch
+    from stylespeaker.adapt.exports import FORMATS, export, resolve_format
+    from stylespeaker.adapt.extract import load_model
+    from stylespeaker.reconstruction.fileio import check_output
+
+    if not style:
+        raise InputError("--style", "give at least one --style STYLE.json")
+    if output is None:
+        raise InputError("-o", "give the output with -o OUT")
+    if fps is not None:
+        check_fps(fps)
+    w = None
+    if weights is not None:
+        try:
+            w = [float(x) for x in weights.split(",")]
+        except ValueError:
+            raise InputError("--weights", f"not a comma-separated list of numbers: "
+                             f"{weights!r}") from None
+        if len(w) != len(style):
+            raise InputError("--weights", f"{len(w)} weights for {len(style)} styles")
+    if not (alpha == alpha) or abs(alpha) > 10:
+        raise InputError("--alpha", f"must be a number in [-10, 10], got {alpha}")
+    ckpt = checkpoint if checkpoint is not None else default_checkpoint()
+    dev = resolve_device(device)
+    if batch is not None:
+        if audio is not None:
+            raise InputError(batch, "give either --batch FOLDER or one audio file, not both")
+        if fmt is None:
+            raise typer.BadParameter("--batch needs --format", param_hint="--format")
+        if fmt.lower() not in FORMATS:
+            raise typer.BadParameter(f"unknown format {fmt!r}", param_hint="--format")
+        lm = load_model(ckpt, dev)
+        with _progress(quiet, "animating") as cb:
+            result = animate_batch(batch, list(style), output, fmt, lm, weights=w, alpha=alpha,
+                                   fps=fps, device=dev, force=force,
+                                   progress=_stage_progress(cb))
+        if not quiet:
+            typer.echo(f"wrote {len(result.written)} animations into {output}")
+        _report_batch(result)
+        return
+    if audio is None:
+        raise InputError("AUDIO", "give an audio file (or --batch FOLDER)")
+    try:
+        resolve_format(output, fmt)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--format") from None
+    check_output(output, force)
+    lm = load_model(ckpt, dev)
+    with _progress(quiet, "animating") as cb:
+        seq = run_animate(audio, list(style), lm, weights=w, alpha=alpha, fps=fps, device=dev,
+                          progress=_stage_progress(cb),
+                          on_warning=lambda m: typer.echo(f"warning: {m}", err=True))
+    export(seq, output, fmt, audio=audio, force=force)
+    if not quiet:
+        typer.echo(f"wrote {output}: {seq.num_frames} frames at {seq.fps:g} fps")
+
+
+@app.command(epilog="Examples:\n\n  stylespeaker inspect me.json\n\n  stylespeaker inspect "
+             "a.json b.json --plot styles.png\n\n  stylespeaker inspect a.json --json")
+@cli_errors
+def inspect(
+    styles: Annotated[list[Path], typer.Argument(help="STYLE.json files.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of "
+                                           "tables.")] = False,
+    plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG: π heatmap and "
+                                              "style map.")] = None,
+    checkpoint: CheckpointOpt = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Show each style's primitive weights π, its top primitives and the nearest training
+    speakers; optionally plot a π heatmap and a style map."""
+    import json
+
+    from stylespeaker.adapt.extract import load_model
+    from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
+    from stylespeaker.reconstruction.fileio import check_output
+
+    if plot is not None:
+        check_output(plot, force)
+    ckpt = checkpoint if checkpoint is not None else default_checkpoint()
+    lm = load_model(ckpt, resolve_device(device))
+    rows = inspect_styles(list(styles), lm)
+    if plot is not None:
+        plot_styles(list(styles), lm, plot, force=force)
+    if json_out:
+        typer.echo(json.dumps(rows))
+    elif not quiet:
+        typer.echo(format_table(rows))
+        if plot is not None:
+            typer.echo(f"wrote {plot}")
 
 
 corpus_app = typer.Typer(help="Build training corpora (synthetic, or from talking videos).",

@@ -261,3 +261,51 @@ def test_evaluate_missing_checkpoint(tmp_path):
     r = runner.invoke(app, ["evaluate", str(tmp_path), "--checkpoint", str(missing)])
     assert r.exit_code == 1 and r.stderr.startswith("error: ")
     assert "Traceback" not in r.output
+
+
+def test_extract_animate_inspect(tmp_path, real_dir):
+    """The adaptation workflow end to end on real media with a tiny trained checkpoint."""
+    pytest.importorskip("espeakng_loader")
+    import json
+
+    data = tmp_path / "corpus"
+    assert runner.invoke(app, ["corpus", "synth", str(data), "--small", "-q"]).exit_code == 0
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(TINY_TRAIN))
+    run = tmp_path / "run"
+    assert runner.invoke(app, ["train", str(data), "-o", str(run), "--config", str(cfg), "-q",
+                               "--device", "cpu"]).exit_code == 0
+    ck = ["--checkpoint", str(run / "best"), "--device", "cpu", "-q"]
+    clip = real_dir / "video" / "grid_swwp2s.mpg"
+    style = tmp_path / "me.json"
+    r = runner.invoke(app, ["extract-style", str(clip), "-o", str(style), "--name", "me", *ck])
+    assert r.exit_code == 0, r.output
+    assert json.loads(style.read_text())["format"] == "stylespeaker-style"
+    speech = real_dir / "speech" / "sense_and_sensibility_01_austen_64kb-0870.wav"
+    for suffix in (".npz", ".csv", ".glb"):
+        out = tmp_path / f"anim{suffix}"
+        r = runner.invoke(app, ["animate", str(speech), "--style", str(style), "-o", str(out),
+                                *ck])
+        assert r.exit_code == 0, r.output
+        assert out.exists()
+    seq = MeshSequence.load(tmp_path / "anim.npz")
+    assert np.allclose(seq.template, np.asarray(json.loads(style.read_text())["template"]),
+                       atol=1e-5)
+    r = runner.invoke(app, ["inspect", str(style), "--json", "--plot", str(tmp_path / "p.png"),
+                            "--checkpoint", str(run / "best"), "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    rows = json.loads(r.stdout)
+    assert len(rows) == 1 and rows[0]["name"] == "me"
+    assert abs(sum(rows[0]["primitive_weights"]) - 1) < 1e-4
+    assert len(rows[0]["nearest_speakers"]) == 3 and len(rows[0]["top_primitives"]) == 3
+    assert (tmp_path / "p.png").stat().st_size > 1000
+    # bad input
+    one_error_line(runner.invoke(app, ["animate", str(speech), "--style",
+                                       str(tmp_path / "none.json"), "-o",
+                                       str(tmp_path / "x.npz"), *ck]), tmp_path / "none.json")
+    r = runner.invoke(app, ["animate", str(speech), "--style", str(style), "-o",
+                            str(tmp_path / "x.xyz"), *ck])
+    assert r.exit_code == 2
+    one_error_line(runner.invoke(app, ["animate", str(speech), "--style", str(style),
+                                       "--weights", "0.5,0.5", "-o", str(tmp_path / "y.npz"),
+                                       *ck]), "--weights")
