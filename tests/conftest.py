@@ -16,3 +16,32 @@ def real_dir() -> Path:
     if not REAL.is_dir():
         pytest.skip("../shared/data/real is not available")
     return REAL
+
+
+# A tiny StyleSpeaker configuration: trains one epoch on the --small corpus in seconds.
+TINY_TRAIN = {
+    "epochs": 1, "batch_size": 4, "max_frames": 24, "save_every_steps": 0,
+    "model": {"audio": {"n_mels": 16, "width": 16, "layers": 1},
+              "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32},
+              "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
+                        "tcn_kernel": 3}},
+}
+
+
+@pytest.fixture(scope="session")
+def small_corpus(tmp_path_factory) -> Path:
+    """The ``--small`` synthetic corpus (4 + 2 speakers × 6 sentences), built once."""
+    pytest.importorskip("espeakng_loader")
+    from stylespeaker.model.corpus.synth import synth_corpus
+
+    return synth_corpus(tmp_path_factory.mktemp("corpus") / "small", small=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(small_corpus, tmp_path_factory) -> Path:
+    """A training folder of :data:`TINY_TRAIN` on :func:`small_corpus` (``best/`` inside)."""
+    from stylespeaker.model.train import TrainConfig, train
+
+    run = tmp_path_factory.mktemp("run") / "tiny"
+    train(small_corpus, run, TrainConfig.from_dict(TINY_TRAIN), device="cpu")
+    return run

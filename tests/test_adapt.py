@@ -6,7 +6,6 @@ import dataclasses
 import json
 import logging
 import math
-import pickle
 from pathlib import Path
 
 import numpy as np
@@ -27,13 +26,6 @@ from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence, load_mesh_sequence
 
 SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"
-TINY_TRAIN = {
-    "epochs": 1, "batch_size": 4, "max_frames": 24, "save_every_steps": 0,
-    "model": {"audio": {"n_mels": 16, "width": 16, "layers": 1},
-              "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32},
-              "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
-                        "tcn_kernel": 3}},
-}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -45,20 +37,15 @@ def _one_thread():
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, small_corpus, tiny_run):
     """(corpus dir, checkpoint dir, LoadedModel, two .npz references of speaker U01)."""
-    pytest.importorskip("espeakng_loader")
-    from stylespeaker.model.corpus.synth import synth_corpus
-    from stylespeaker.model.train import train
+    from stylespeaker.model.corpus.layout import read_templates
 
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp("adapt")
-    data = synth_corpus(tmp / "corpus", small=True)
-    cfg = tmp / "cfg.json"
-    cfg.write_text(json.dumps(TINY_TRAIN))
-    ckpt = train(data, tmp / "run", config=cfg, device="cpu")
-    with open(data / "templates.pkl", "rb") as f:   # written by our own generator
-        templates = pickle.load(f)
+    data = small_corpus
+    ckpt = tiny_run / "best"
+    templates = read_templates(data / "templates.pkl")  # the restricted unpickler
     faces = np.load(data / "faces.npy")
     refs = []
     for i, sent in enumerate(("U01_sentence01", "U01_sentence02")):

@@ -216,21 +216,12 @@ def test_corpus_from_videos_errors(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-TINY_TRAIN = {
-    "epochs": 1, "batch_size": 4, "max_frames": 24, "save_every_steps": 0,
-    "model": {"audio": {"n_mels": 16, "width": 16, "layers": 1},
-              "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32},
-              "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
-                        "tcn_kernel": 3}},
-}
-
-
-def test_train_then_evaluate(tmp_path):
-    pytest.importorskip("espeakng_loader")
+def test_train_then_evaluate(tmp_path, small_corpus):
     import json
 
-    data = tmp_path / "corpus"
-    assert runner.invoke(app, ["corpus", "synth", str(data), "--small", "-q"]).exit_code == 0
+    from conftest import TINY_TRAIN
+
+    data = small_corpus
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps(TINY_TRAIN))
     run = tmp_path / "run"
@@ -263,18 +254,11 @@ def test_evaluate_missing_checkpoint(tmp_path):
     assert "Traceback" not in r.output
 
 
-def test_extract_animate_inspect(tmp_path, real_dir):
+def test_extract_animate_inspect(tmp_path, real_dir, tiny_run):
     """The adaptation workflow end to end on real media with a tiny trained checkpoint."""
-    pytest.importorskip("espeakng_loader")
     import json
 
-    data = tmp_path / "corpus"
-    assert runner.invoke(app, ["corpus", "synth", str(data), "--small", "-q"]).exit_code == 0
-    cfg = tmp_path / "cfg.json"
-    cfg.write_text(json.dumps(TINY_TRAIN))
-    run = tmp_path / "run"
-    assert runner.invoke(app, ["train", str(data), "-o", str(run), "--config", str(cfg), "-q",
-                               "--device", "cpu"]).exit_code == 0
+    run = tiny_run
     ck = ["--checkpoint", str(run / "best"), "--device", "cpu", "-q"]
     clip = real_dir / "video" / "grid_swwp2s.mpg"
     style = tmp_path / "me.json"
