@@ -538,6 +538,9 @@ def corpus_synth(
     fps: Annotated[float, typer.Option("--fps", help="Motion frame rate.")] = 30.0,
     augment: Annotated[bool, typer.Option("--augment", help="Degrade the audio (noise, "
                                           "reverb, band-limit, codec, gain).")] = False,
+    voices: Annotated[str, typer.Option("--voices", help="speaker: one voice per speaker; "
+                                        "utterance: a voice per utterance, independent of "
+                                        "the motion style.")] = "speaker",
     quiet: Quiet = False,
     force: Force = False,
 ) -> None:
@@ -552,7 +555,7 @@ def corpus_synth(
     with _progress(quiet, "synthesising") as cb:
         out = synth_corpus(outdir, speakers=speakers, unseen=unseen, sentences=sentences,
                            seed=seed, small=small, fps=fps, augment=augment, force=force,
-                           progress=_stage_progress(cb))
+                           progress=_stage_progress(cb), voices=voices)
     if not quiet:
         typer.echo(f"wrote {out}")
 

@@ -115,3 +115,21 @@ def test_bad_input(corpus: Path, tmp_path: Path) -> None:
     with pytest.raises(InputError, match="sentences"):
         synth_corpus(tmp_path / "x", sentences=2)
     assert not (tmp_path / "x").exists()
+
+
+def test_voices_per_utterance(tmp_path):
+    """--voices utterance: voices vary within a speaker; motion draws are unchanged."""
+    import json
+
+    pytest.importorskip("espeakng_loader")
+    from stylespeaker.model.corpus.synth import synth_corpus
+
+    a = synth_corpus(tmp_path / "a", small=True, seed=2)
+    b = synth_corpus(tmp_path / "b", small=True, seed=2, voices="utterance")
+    ma = json.loads((a / "metadata.json").read_text())
+    mb = json.loads((b / "metadata.json").read_text())
+    assert all(s["voice"] is None for s in mb["speakers"].values())
+    assert ma["speakers"]["S01"]["style"] == mb["speakers"]["S01"]["style"]
+    voices = {json.dumps(u["voice"], sort_keys=True) for sid, u in mb["utterances"].items()
+              if sid.startswith("S01_")}
+    assert len(voices) > 1

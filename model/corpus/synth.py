@@ -130,7 +130,7 @@ def _check_counts(speakers: int, unseen: int, sentences: int, fps: float) -> Non
 def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int = 8,
                  sentences: int = 40, seed: int = 0, small: bool = False, fps: float = 30.0,
                  augment: bool = False, force: bool = False,
-                 progress: Progress | None = None) -> Path:
+                 progress: Progress | None = None, voices: str = "speaker") -> Path:
     """Generate the synthetic corpus (what ``stylespeaker corpus synth`` calls).
 
     Args:
@@ -145,6 +145,10 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
             band-limit, codec, gain; drawn per utterance and recorded); motion is unchanged.
         force: replace an existing ``outdir``.
         progress: ``progress("utterances", done, total)`` after each utterance.
+        voices: ``"speaker"``: one voice per speaker (like a real corpus); ``"utterance"``: a
+            voice drawn per utterance, independent of the motion style, so that a model
+            cannot recognise training speakers by their voice instead of using the style
+            reference (the voice is recorded per utterance in metadata either way).
 
     Returns:
         ``outdir`` as a Path. Files: ``wav/`` 16 kHz mono PCM-16, ``vertices_npy/`` float32
@@ -158,11 +162,13 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
     if small:
         speakers, unseen, sentences = SMALL["speakers"], SMALL["unseen"], SMALL["sentences"]
     _check_counts(speakers, unseen, sentences, fps)
+    if voices not in ("speaker", "utterance"):
+        raise InputError("--voices", f"must be speaker or utterance, got {voices!r}")
     n_train, n_val, n_test = split_counts(int(sentences))
     out = check_output(outdir, force)
     from . import tts  # raises TTSUnavailableError (an InputError) without the extra
 
-    voices = tts.list_voices("en")
+    voice_names = tts.list_voices("en")
     fm = load_face_model(dtype=torch.float64)
     fm32 = load_face_model()
     seen_names, unseen_names = speaker_names(int(speakers), int(unseen))
@@ -179,19 +185,22 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
             seen = k < len(seen_names)
             srng = np.random.default_rng([int(seed) % 2**63, 1, k])
             style = sample_style(srng, identity_std=fm32.arrays.identity_std)
-            voice = _voice_for(srng, voices)
+            voice = _voice_for(srng, voice_names)
             ident = torch.tensor(style.identity, dtype=torch.float64)
             template = fm.neutral(ident)  # (V, 3) float64 metres
             templates[subject] = template.numpy().astype(np.float32)
             texts = make_sentences(int(sentences), seed=int(seed) * 1_000_003 + k)
             speakers_meta[subject] = {"seen": seen, "index": k, "style": style.to_dict(),
-                                      "voice": voice}
+                                      "voice": voice if voices == "speaker" else None}
             coeff_list: list[np.ndarray] = []
             ids: list[str] = []
             for j, text in enumerate(texts):
                 sid = L.sequence_id(subject, sentence_name(j, int(sentences)))
                 urng = np.random.default_rng([int(seed) % 2**63, 2, k, j])
                 cond = sample_condition(urng)
+                if voices == "utterance":  # own generator: the other draws stay as they are
+                    voice = _voice_for(np.random.default_rng([int(seed) % 2**63, 3, k, j]),
+                                       voice_names)
                 params = tts.VoiceParams(
                     voice=voice["voice"], variant=voice["variant"],
                     rate_wpm=int(round(BASE_RATE_WPM * cond.rate)), pitch=voice["pitch"],
