@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import TINY_TRAIN
 from safetensors.torch import load_file, save_file
 
 from stylespeaker.model import checkpoint as C
@@ -19,13 +20,7 @@ from stylespeaker.model.train import TrainConfig, _Loader, motion_rms, train
 from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.face_model import MODEL_ID
 
-TINY = {
-    "epochs": 2, "batch_size": 8, "max_frames": 24, "save_every_steps": 0,
-    "model": {"audio": {"n_mels": 16, "width": 16, "layers": 1},
-              "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32},
-              "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
-                        "tcn_kernel": 3}},
-}
+TINY = {**TINY_TRAIN, "epochs": 2, "batch_size": 8}
 
 
 def tiny(**over: object) -> TrainConfig:
