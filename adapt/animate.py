@@ -46,11 +46,11 @@ from stylespeaker.adapt.extract import (
     Progress,
     list_inputs,
     load_model,
+    run_batch,
 )
 from stylespeaker.adapt.style_file import StyleFile, check_compatible, load_style, mix_styles
 from stylespeaker.reconstruction.audio import AUDIO_SUFFIXES, Audio, load_audio, resample
 from stylespeaker.reconstruction.errors import InputError
-from stylespeaker.reconstruction.fileio import check_output
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 
 log = logging.getLogger(__name__)
@@ -275,24 +275,13 @@ def animate_batch(audio_dir: str | os.PathLike[str], style: StyleLike | Sequence
     _, warnings, styles = checked_style(style, lm, weights)
     for w in warnings:
         log.warning(w)
-    result = BatchResult(skipped=others, warnings=warnings)
-    seen: dict[str, Path] = {}
-    for i, path in enumerate(inputs):
-        target = out / f"{path.stem}.{f}"
-        try:
-            if path.stem in seen:
-                raise InputError(path, f"same name as {seen[path.stem].name}: both would write "
-                                       f"{target}")
-            seen[path.stem] = path
-            check_output(target, force)
-            seq = animate(path, styles, lm, weights=weights, alpha=alpha, fps=fps,
-                          on_warning=lambda _w: None)
-            result.written.append(export(seq, target, f, audio=path, force=force))
-        except InputError as e:
-            result.errors.append((path, e.problem if e.path == os.fspath(path) else str(e)))
-        if progress is not None:
-            progress("files", i + 1, len(inputs))
-    return result
+    def one(path: Path, target: Path) -> Path:
+        seq = animate(path, styles, lm, weights=weights, alpha=alpha, fps=fps,
+                      on_warning=lambda _w: None)
+        return export(seq, target, f, audio=path, force=force)
+
+    return run_batch(inputs, out, f, one, BatchResult(skipped=others, warnings=warnings), force,
+                     progress, "files")
 
 
 __all__ = ["OVERLAP_S", "WINDOW_S", "animate", "animate_batch", "checked_style", "resolve_styles",

@@ -266,25 +266,40 @@ def extract_styles_batch(video_dir: str | os.PathLike[str], out_dir: str | os.Pa
     if out.exists() and not out.is_dir():
         raise InputError(out, "output must be a folder")
     lm = load_model(checkpoint, device)
-    result = BatchResult(skipped=others)
+
+    def one(video: Path, target: Path) -> Path:
+        return extract_style([video], lm, name=video.stem).save(target, force=force)
+
+    return run_batch(inputs, out, "json", one, BatchResult(skipped=others), force, progress,
+                     "videos")
+
+
+def run_batch(inputs: Sequence[Path], out: Path, suffix: str,
+              work: Callable[[Path, Path], Path], result: BatchResult, force: bool,
+              progress: Progress | None, stage: str) -> BatchResult:
+    """Run ``work(input, out/<stem>.<suffix>)`` for every input of a batch command.
+
+    Per-file failures (InputError) are recorded in ``result.errors`` and the batch goes on;
+    two inputs with the same stem, or an existing output without ``force``, are such failures.
+    """
     seen: dict[str, Path] = {}
-    for i, video in enumerate(inputs):
-        target = out / f"{video.stem}.json"
+    for i, path in enumerate(inputs):
+        target = out / f"{path.stem}.{suffix}"
         try:
-            if video.stem in seen:
-                raise InputError(video, f"same name as {seen[video.stem].name}: both would write "
-                                        f"{target}")
-            seen[video.stem] = video
+            if path.stem in seen:
+                raise InputError(path, f"same name as {seen[path.stem].name}: both would write "
+                                       f"{target}")
+            seen[path.stem] = path
             check_output(target, force)
-            style = extract_style([video], lm, name=video.stem)
-            result.written.append(style.save(target, force=force))
+            result.written.append(work(path, target))
         except InputError as e:
-            result.errors.append((video, e.problem if e.path == os.fspath(video) else str(e)))
+            result.errors.append((path, e.problem if e.path == os.fspath(path) else str(e)))
         if progress is not None:
-            progress("videos", i + 1, len(inputs))
+            progress(stage, i + 1, len(inputs))
     return result
 
 
 __all__ = ["VIDEO_SUFFIXES", "WINDOW_FRAMES", "BatchResult", "LoadedModel", "extract_style",
            "extract_styles_batch", "list_inputs", "load_model", "primitive_weights_of",
+           "run_batch",
            "speaker_style_of"]
