@@ -81,6 +81,11 @@ def load_model(checkpoint: CheckpointLike | LoadedModel,
         return checkpoint
     dev = resolve_device(device)
     ckpt = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
+    sc = ckpt.config.style
+    if sc.source != "reference" or sc.infusion != "primitives":
+        raise InputError(ckpt.path, f"this is an ablation/baseline checkpoint (style.source "
+                                    f"{sc.source!r}, style.infusion {sc.infusion!r}); style "
+                                    "adaptation needs a full StyleSpeaker checkpoint")
     return LoadedModel(checkpoint=ckpt, model=ckpt.build_model(dev), device=dev)
 
 

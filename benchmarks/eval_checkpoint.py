@@ -46,7 +46,7 @@ def main() -> None:
     for split in ("test-a", "test-b"):
         split_results = []
         for label, pred in predictors:
-            r = evaluate(pred, index, split,
+            r = evaluate(pred, index, split, speakers=list(ckpt.speakers),
                          checkpoint=str(ckpt.path) if pred is model else f"baseline: {label}")
             split_results.append(r)
         results += split_results

@@ -215,41 +215,80 @@ def render(
         typer.echo(f"wrote {output}")
 
 
-@app.command(epilog="Example:\n\n  stylespeaker demo -o demo_out")
-@cli_errors
-def demo(
-    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder.")] = Path(
-        "demo_out"),
-    quiet: Quiet = False,
-    force: Force = False,
-) -> None:
-    """Offline demo. For now: the face-model showcase (every blendshape on the textured
-    template, with a head turn and an audio click at each shape's peak) as an mp4."""
-    from stylespeaker.reconstruction.showcase import render_showcase
-
-    with _progress(quiet, "rendering showcase") as cb:
-        paths = render_showcase(output, force=force, progress=cb)
-    if not quiet:
-        for kind, p in paths.items():
-            typer.echo(f"{kind}: {p}")
-
-
 def default_checkpoint() -> Path:
-    """The checkpoint shipped inside the package (``model/assets/default``)."""
-    from importlib import resources
+    """The checkpoint shipped inside the package (``model/assets/default``); InputError naming
+    ``--checkpoint`` when none is shipped (:func:`stylespeaker.adapt.demo.default_checkpoint`)."""
+    from stylespeaker.adapt.demo import default_checkpoint as shipped
 
-    ref = resources.files("stylespeaker.model") / "assets" / "default"
-    path = Path(str(ref))
-    if not (path / "model.safetensors").is_file():
-        raise InputError("--checkpoint", "no default checkpoint is shipped in this version yet; "
-                         "pass --checkpoint CKPT_DIR (train one with `stylespeaker train`)")
-    return path
+    return shipped()
 
 
 CheckpointOpt = Annotated[Path | None, typer.Option(
     "--checkpoint", help="Checkpoint directory (default: the one shipped in the package).")]
 DatasetOpt = Annotated[str, typer.Option(
     "--dataset", help="auto (metadata.json) | synthetic | vocaset | biwi | generic.")]
+
+
+def _stage_bar(quiet: bool):
+    """Like :func:`_progress`, but yields ``cb(stage, done, total)`` and shows the stage."""
+    import contextlib
+
+    @contextlib.contextmanager
+    def ctx():
+        if quiet or not sys.stderr.isatty():
+            yield None
+            return
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn("{task.description:<12}"), BarColumn(),
+                      TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+                      transient=True) as prog:
+            task = prog.add_task("demo", total=None)
+
+            def cb(stage: str, done: int, total: int) -> None:
+                prog.update(task, description=stage, completed=done, total=total or None)
+
+            yield cb
+
+    return ctx()
+
+
+@app.command(epilog="Examples:\n\n  stylespeaker demo -o demo_out\n\n"
+             "  stylespeaker demo -o demo_out --force --checkpoint runs/default/best\n\n"
+             "  stylespeaker demo -o showcase --showcase   # the face-model showcase only")
+@cli_errors
+def demo(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Output folder (must not "
+                                         "exist unless --force).")] = Path("demo_out"),
+    showcase: Annotated[bool, typer.Option("--showcase", help="Only render the face-model "
+                                           "showcase (every blendshape on the textured "
+                                           "template; no checkpoint needed).")] = False,
+    checkpoint: CheckpointOpt = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """The offline demo, on media it generates itself: a synthetic unseen speaker's reference
+    video and a TTS speech wav → reconstruct → extract-style → animate (npz, textured mp4
+    with the speech, glb) → inspect (table and plot). Prints where every output is."""
+    if showcase:
+        from stylespeaker.reconstruction.showcase import render_showcase
+
+        with _progress(quiet, "rendering showcase") as cb:
+            paths = render_showcase(output, force=force, progress=cb)
+        if not quiet:
+            for kind, p in paths.items():
+                typer.echo(f"{kind}: {p}")
+        return
+    from stylespeaker.adapt.demo import run_demo
+
+    dev = resolve_device(device)
+    with _stage_bar(quiet) as cb:   # checkpoint None → the shipped one (after the output check)
+        paths = run_demo(output, checkpoint=checkpoint, device=dev, force=force, progress=cb)
+    if not quiet:
+        typer.echo(paths["inspect_table"].read_text().rstrip("\n"))
+        for kind, p in paths.items():
+            typer.echo(f"{kind}: {p}")
 
 
 @app.command(epilog="Examples:\n\n  stylespeaker train data/synth -o runs/default\n\n"
@@ -326,7 +365,8 @@ def evaluate(
     dev = resolve_device(device)
     with _progress(quiet, f"evaluating {split}") as cb:
         result = run_eval(ckpt.build_model(dev), index, split, device=dev,
-                          progress=_stage_progress(cb), checkpoint=str(ckpt.path))
+                          progress=_stage_progress(cb), checkpoint=str(ckpt.path),
+                          speakers=list(ckpt.speakers))
     if output is not None:
         write_metrics(result, output, force=force)
     if json_out:

@@ -264,6 +264,10 @@ def load_checkpoint(path: str | os.PathLike[str], *, face_model_id: str | None =
     model_dict = meta.get("model")
     if not isinstance(model_dict, dict):
         raise InputError(cpath, "config.json has no 'model' section")
+    dec = model_dict.get("decoder")
+    if isinstance(dec, dict) and "feedback" not in dec:
+        # written before decoder.feedback existed: those models fed back the motion
+        model_dict = {**model_dict, "decoder": {**dec, "feedback": "motion"}}
     cfg = ModelConfig.from_dict(model_dict, source=str(cpath))
     fm = meta.get("face_model")
     if not isinstance(fm, dict) or not isinstance(fm.get("id"), str) \

@@ -19,6 +19,9 @@ from typing import Any, TypeVar
 from ..reconstruction.errors import InputError
 
 AUDIO_KINDS = ("mel", "wavlm")
+FEEDBACK_KINDS = ("none", "motion")
+INFUSION_KINDS = ("primitives", "additive")
+STYLE_SOURCES = ("reference", "onehot")
 
 
 class ConfigError(InputError):
@@ -77,6 +80,13 @@ class DecoderConfig:
         align_window: the alignment mask lets motion frame t attend to audio frames
             t - w … t + w (both at the motion frame rate); 0 = FaceFormer's diagonal.
         dropout: dropout inside the decoder (training only).
+        feedback: what the decoder reads as the input of frame t. ``"none"`` (default):
+            nothing but the positional encoding, so Z = D_v(A) depends on the audio alone
+            (eq. 3) and is style-agnostic by construction; the decoder is still causal and
+            decodes frame by frame with a KV cache. ``"motion"``: FaceFormer's feedback of
+            the previous frame's motion (teacher-forced in training). With ``"motion"``
+            teacher forcing hands the decoder the ground truth's own speaking style through
+            the past frames, and training learns to ignore the style path (docs/model.md).
         max_len: size hint (frames) for the cached bias table; it grows on demand, so longer
             sequences work — this is not a limit.
     """
@@ -88,6 +98,7 @@ class DecoderConfig:
     period: int = 30
     align_window: int = 1
     dropout: float = 0.1
+    feedback: str = "none"
     max_len: int = 600
 
 
@@ -103,6 +114,14 @@ class StyleConfig:
         tcn_width: their channels.
         tcn_kernel: their kernel size (odd).
         alpha: α of eq. 2, Ŝ_g = S_r + α·S_bias (paper: 0.1); overridable per call.
+        infusion: ``"primitives"`` (the paper's eq. 4–5) or ``"additive"`` — the
+            "w/o style primitives" ablation: z^s = z + Linear(Ŝ_g), the style fed directly
+            into the features as most earlier methods do.
+        source: where S_r comes from. ``"reference"`` (the paper): the speaker style
+            extractor on a reference motion. ``"onehot"``: FaceFormer's baseline — a learned
+            embedding per training speaker (initialised at the one-hot codes); an unseen
+            speaker gets the mean training speaker.
+        num_speakers: K, the training speakers of ``"onehot"`` (0 otherwise).
     """
 
     d_s: int = 64
@@ -111,6 +130,9 @@ class StyleConfig:
     tcn_width: int = 64
     tcn_kernel: int = 5
     alpha: float = 0.1
+    infusion: str = "primitives"
+    source: str = "reference"
+    num_speakers: int = 0
 
 
 @dataclass
@@ -181,9 +203,17 @@ class ModelConfig:
             (d.period >= 1 and d.align_window >= 0 and d.max_len >= 1,
              "decoder.period >= 1, decoder.align_window >= 0, decoder.max_len >= 1"),
             (0.0 <= d.dropout < 1.0, "decoder.dropout must be in [0, 1)"),
+            (d.feedback in FEEDBACK_KINDS, f"decoder.feedback must be one of "
+                                           f"{', '.join(FEEDBACK_KINDS)}, not {d.feedback!r}"),
             (s.d_s > 0 and s.primitives >= 1 and s.tcn_layers >= 0 and s.tcn_width > 0,
              "style sizes must be positive (primitives >= 1)"),
             (s.tcn_kernel % 2 == 1, "style.tcn_kernel must be odd"),
+            (s.infusion in INFUSION_KINDS, f"style.infusion must be one of "
+                                           f"{', '.join(INFUSION_KINDS)}, not {s.infusion!r}"),
+            (s.source in STYLE_SOURCES, f"style.source must be one of "
+                                        f"{', '.join(STYLE_SOURCES)}, not {s.source!r}"),
+            (s.source != "onehot" or s.num_speakers >= 1,
+             "style.num_speakers >= 1 is required when style.source is 'onehot'"),
             (m.num_vertices >= 1 and m.fps > 0 and m.motion_scale > 0,
              "mesh.num_vertices >= 1, mesh.fps > 0 and mesh.motion_scale > 0"),
         ]

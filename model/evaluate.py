@@ -166,11 +166,16 @@ class ModelPredictor:
         device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"`` or a torch device.
         alpha: α of eq. 2 (default: the model config's).
         name: label in results.
+        speakers: the checkpoint's training speakers in one-hot order; the one-hot baseline
+            (``style.source = "onehot"``) animates a seen speaker with its own embedding and
+            an unseen one with the mean training speaker (ignoring the reference).
     """
 
     def __init__(self, model: StyleSpeaker, device: str | torch.device = "cpu",
-                 alpha: float | None = None, name: str = "stylespeaker") -> None:
+                 alpha: float | None = None, name: str = "stylespeaker",
+                 speakers: list[str] | None = None) -> None:
         self.model = model
+        self.speakers = list(speakers or [])
         self.device = resolve_device(device)
         self.alpha = alpha
         self.name = name
@@ -198,9 +203,10 @@ class ModelPredictor:
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(a, dtype=dtype, device=dev)[None]
 
+        sid = self.speakers.index(inp.subject) if inp.subject in self.speakers else -1
         out = self.model.generate(
             t(inp.audio), t(inp.template), t(inp.reference_motion),
-            num_frames=inp.num_frames,
+            speaker_ids=torch.tensor([sid], device=dev), num_frames=inp.num_frames,
             frame_lengths=torch.tensor([inp.num_frames], device=dev),
             alpha=self.alpha, use_cache=True)
         return out.vertices[0].float().cpu().numpy()
@@ -323,7 +329,8 @@ def evaluate(model: StyleSpeaker | Predictor, index: DatasetIndex, split: str = 
              face_region: ArrayLike | None = None, device: str | torch.device = "cpu",
              progress: Progress | None = None, checkpoint: str | None = None,
              references: Mapping[str, str] | None = None,
-             alpha: float | None = None) -> dict[str, Any]:
+             alpha: float | None = None, speakers: list[str] | None = None
+             ) -> dict[str, Any]:
     """Score a model or a baseline on one split with the reference protocol.
 
     Args:
@@ -339,6 +346,7 @@ def evaluate(model: StyleSpeaker | Predictor, index: DatasetIndex, split: str = 
         checkpoint: recorded as ``"checkpoint"`` (default: the predictor's name).
         references: per-speaker reference overrides (:func:`evaluation_plan`).
         alpha: α of eq. 2 for a StyleSpeaker (default: its config's).
+        speakers: a StyleSpeaker's training speakers (one-hot order; :class:`ModelPredictor`).
 
     Returns:
         The result dict (module docstring); metrics in mm (metres data) or the data's units.
@@ -349,7 +357,7 @@ def evaluate(model: StyleSpeaker | Predictor, index: DatasetIndex, split: str = 
         ValueError: a prediction of the wrong shape or with non-finite values.
     """
     if isinstance(model, StyleSpeaker):
-        predictor: Predictor = ModelPredictor(model, device, alpha=alpha)
+        predictor: Predictor = ModelPredictor(model, device, alpha=alpha, speakers=speakers)
     elif isinstance(model, Predictor):
         predictor = model
     else:

@@ -428,27 +428,44 @@ class StyleInfusion(nn.Module):
     π = softmax(P Ŝ_g + p) over e primitives; W = Σ π_i W_i (d_m × d_m), b = Σ π_i b_i;
     z^s_t = W z_t + b. The W_i start near the identity (plus small noise so primitives differ),
     so at initialisation z^s ≈ z whatever the style.
+
+    ``kind="additive"`` is the "w/o style primitives" ablation: z^s_t = z_t + Linear(Ŝ_g)
+    (zero-initialised, so z^s = z at the start too); π is then a single weight 1.
     """
 
-    def __init__(self, d_s: int, d_m: int, primitives: int) -> None:
+    def __init__(self, d_s: int, d_m: int, primitives: int, kind: str = "primitives") -> None:
         super().__init__()
+        self.kind = kind
+        if kind == "additive":
+            self.shift = nn.Linear(d_s, d_m)
+            nn.init.zeros_(self.shift.weight)
+            nn.init.zeros_(self.shift.bias)
+            return
         self.attention = nn.Linear(d_s, primitives)
         eye = torch.eye(d_m).expand(primitives, d_m, d_m)
         self.weights = nn.Parameter(eye + 0.02 * torch.randn(primitives, d_m, d_m))
         self.biases = nn.Parameter(0.02 * torch.randn(primitives, d_m))
 
     def primitive_weights(self, style: Tensor) -> Tensor:
-        """Ŝ_g (B, d_s) → π (B, e), rows on the simplex."""
+        """Ŝ_g (B, d_s) → π (B, e), rows on the simplex ((B, 1) ones when additive)."""
+        if self.kind == "additive":
+            return style.new_ones(style.shape[0], 1)
         return torch.softmax(self.attention(style), dim=-1)
 
-    def combine(self, pi: Tensor) -> tuple[Tensor, Tensor]:
-        """π (B, e) → W (B, d_m, d_m), b (B, d_m)."""
+    def combine(self, pi: Tensor, style: Tensor | None = None) -> tuple[Tensor | None, Tensor]:
+        """π (B, e) → W (B, d_m, d_m), b (B, d_m). Additive: (None, Linear(style))."""
+        if self.kind == "additive":
+            if style is None:
+                raise ValueError("the additive infusion needs the style")
+            return None, self.shift(style)
         return (torch.einsum("be,eij->bij", pi, self.weights),
                 pi @ self.biases)
 
     @staticmethod
-    def apply(z: Tensor, W: Tensor, b: Tensor) -> Tensor:
-        """z (B, T, d_m) → z^s (B, T, d_m) = W z + b per frame."""
+    def apply(z: Tensor, W: Tensor | None, b: Tensor) -> Tensor:
+        """z (B, T, d_m) → z^s (B, T, d_m) = W z + b per frame (z + b when W is None)."""
+        if W is None:
+            return z + b[:, None]
         return torch.baddbmm(b[:, None], z, W.transpose(1, 2))
 
 
@@ -506,15 +523,26 @@ class StyleSpeaker(nn.Module):
         self.audio_encoder = build_audio_encoder(config.audio)
         d_a = self.audio_encoder.output_dim
         self.audio_proj = nn.Linear(d_a, d)
-        self.motion_proj = nn.Linear(V3, d)       # fed-back previous frame → decoder input
+        # fed-back previous frame → decoder input (FaceFormer); absent with feedback "none"
+        self.motion_proj = nn.Linear(V3, d) if dc.feedback == "motion" else None
         self.start = nn.Parameter(0.02 * torch.randn(d))  # decoder input of frame 0
         self.input_drop = nn.Dropout(dc.dropout)
         self.decoder = VisemeDecoder(dc)
-        self.speaker_extractor = StyleExtractor(V3, sc)   # reference motion → S_r
+        # reference motion → S_r; the one-hot baseline looks S_r up by speaker instead
+        self.speaker_extractor = StyleExtractor(V3, sc) if sc.source == "reference" else None
+        self.speaker_embedding = None
+        if sc.source == "onehot":
+            emb = torch.zeros(sc.num_speakers, sc.d_s)
+            k = min(sc.num_speakers, sc.d_s)
+            emb[torch.arange(k), torch.arange(k)] = 1.0
+            if sc.num_speakers > sc.d_s:   # more speakers than dimensions: random unit codes
+                emb[sc.d_s:] = nn.functional.normalize(torch.randn(sc.num_speakers - sc.d_s,
+                                                                   sc.d_s), dim=-1)
+            self.speaker_embedding = nn.Parameter(emb)
         self.speaking_extractor = StyleExtractor(V3, sc)  # target motion → S_g
         self.audio_extractor = StyleExtractor(d_a, sc)    # audio features → S_a
         self.enhance = nn.Linear(2 * sc.d_s, sc.d_s)      # W_s, b_s of eq. 1
-        self.infusion = StyleInfusion(sc.d_s, d, sc.primitives)
+        self.infusion = StyleInfusion(sc.d_s, d, sc.primitives, sc.infusion)
         self.mesh_decoder = nn.Linear(d, V3)
         # zero-initialised output: at initialisation every frame is exactly the template
         nn.init.zeros_(self.mesh_decoder.weight)
@@ -537,8 +565,21 @@ class StyleSpeaker(nn.Module):
                       reference_lengths: Tensor | None = None) -> Tensor:
         """S_r from reference motion (B, T_r, V, 3) (vertices − template, any T_r ≥ 1)
         → (B, d_s)."""
+        if self.speaker_extractor is None:
+            raise ValueError("this model (style.source 'onehot') has no speaker style "
+                             "extractor; give speaker_ids")
         lengths = _full(reference_lengths, reference_motion)
         return self.speaker_extractor(self._motion(reference_motion), lengths)
+
+    def embedded_style(self, speaker_ids: Tensor) -> Tensor:
+        """One-hot baseline: S_r of training speakers (B,) long → (B, d_s); id −1 (an unseen
+        speaker) → the mean training speaker."""
+        if self.speaker_embedding is None:
+            raise ValueError("speaker_ids need a model with style.source 'onehot'")
+        emb = self.speaker_embedding
+        ids = speaker_ids.to(emb.device).long()
+        seen = emb[ids.clamp(min=0)]
+        return torch.where((ids >= 0)[:, None], seen, emb.mean(0, keepdim=True).expand_as(seen))
 
     def speaking_style(self, motion: Tensor, lengths: Tensor | None = None) -> Tensor:
         """S_g from target motion (B, T, V, 3) → (B, d_s) (supervision of Ŝ_g)."""
@@ -564,6 +605,7 @@ class StyleSpeaker(nn.Module):
 
     def forward(self, audio: Tensor, template: Tensor, reference_motion: Tensor | None = None,
                 *, target_motion: Tensor, speaker_style: Tensor | None = None,
+                speaker_ids: Tensor | None = None,
                 audio_lengths: Tensor | None = None, frame_lengths: Tensor | None = None,
                 reference_lengths: Tensor | None = None, teacher_motion: Tensor | None = None,
                 alpha: float | None = None) -> StyleSpeakerOutput:
@@ -573,8 +615,11 @@ class StyleSpeaker(nn.Module):
             audio: (B, N) waveform, 16 kHz. template: (B, V, 3) or (V, 3), data units.
             reference_motion: (B, T_r, V, 3) motion of another sentence of the same speaker
                 (or pass ``speaker_style`` = S_r (B, d_s) instead).
+            speaker_ids: (B,) long, the one-hot baseline's training-speaker indices (−1 =
+                unseen: the mean speaker); only used when ``style.source`` is ``"onehot"``.
             target_motion: (B, T, V, 3) ground-truth motion (vertices − template) at
-                ``mesh.fps``; it sets T, gives S_g, and is the teacher input.
+                ``mesh.fps``; it sets T and gives S_g (and, with ``decoder.feedback``
+                ``"motion"``, is the teacher input).
             audio_lengths: (B,) valid samples; frame_lengths: (B,) valid frames;
                 reference_lengths: (B,) valid reference frames (None = all).
             teacher_motion: (B, T, V, 3) motion fed to the decoder instead of
@@ -588,10 +633,14 @@ class StyleSpeaker(nn.Module):
         frame_lengths = _full(frame_lengths, target_motion)
         A, mem, s_r, s_a, s_bias, s_hat, pi, W, b = self._prepare(
             audio, T, audio_lengths, frame_lengths, reference_motion, reference_lengths,
-            speaker_style, alpha)
-        teacher = self._motion(target_motion if teacher_motion is None else teacher_motion)
-        prev = self.motion_proj(teacher[:, :-1])                     # (B, T − 1, d)
-        x = torch.cat([self.start.expand(B, 1, -1), prev], dim=1)
+            speaker_style, alpha, speaker_ids)
+        if self.motion_proj is None:  # Z = D_v(A): every frame's input is the start token
+            x = self.start.expand(B, T, -1)
+        else:
+            teacher = self._motion(target_motion if teacher_motion is None
+                                   else teacher_motion)
+            prev = self.motion_proj(teacher[:, :-1])                 # (B, T − 1, d)
+            x = torch.cat([self.start.expand(B, 1, -1), prev], dim=1)
         x = x + periodic_positional_encoding(T, x.shape[-1], self.config.decoder.period,
                                              x.device, x.dtype)
         z = self.decoder(self.input_drop(x), mem, frame_lengths)
@@ -604,7 +653,8 @@ class StyleSpeaker(nn.Module):
 
     @torch.no_grad()
     def generate(self, audio: Tensor, template: Tensor, reference_motion: Tensor | None = None,
-                 *, speaker_style: Tensor | None = None, audio_lengths: Tensor | None = None,
+                 *, speaker_style: Tensor | None = None, speaker_ids: Tensor | None = None,
+                 audio_lengths: Tensor | None = None,
                  num_frames: int | None = None, frame_lengths: Tensor | None = None,
                  reference_lengths: Tensor | None = None, alpha: float | None = None,
                  use_cache: bool = True) -> StyleSpeakerOutput:
@@ -612,7 +662,7 @@ class StyleSpeaker(nn.Module):
         frame's decoder input.
 
         Args:
-            audio, template, reference_motion, speaker_style, audio_lengths,
+            audio, template, reference_motion, speaker_style, speaker_ids, audio_lengths,
                 reference_lengths, alpha: as in :meth:`forward`.
             num_frames: T (default: the frames the longest audio covers at ``mesh.fps``,
                 ceil(N · fps / 16000)). frame_lengths: (B,) valid frames (default from
@@ -633,7 +683,7 @@ class StyleSpeaker(nn.Module):
         T = int(frame_lengths.max()) if num_frames is None else num_frames
         A, mem, s_r, s_a, s_bias, s_hat, pi, W, b = self._prepare(
             audio, T, audio_lengths, frame_lengths, reference_motion, reference_lengths,
-            speaker_style, alpha)
+            speaker_style, alpha, speaker_ids)
         B, d, period = audio.shape[0], self.config.decoder.d_model, self.config.decoder.period
         pe = periodic_positional_encoding(min(T, period), d, period, audio.device, A.dtype)
         z = A.new_zeros(B, T, d)
@@ -650,14 +700,16 @@ class StyleSpeaker(nn.Module):
                 z_t = self.decoder.step(x_prev + pe[t % period], t, cache, frame_lengths,
                                         min_length)
             else:  # rebuild inputs 0 … t and rerun the decoder on the whole prefix
-                x = torch.cat([self.start.expand(B, 1, d), self.motion_proj(out[:, :t])], 1)
+                x = self.start.expand(B, t + 1, d) if self.motion_proj is None else \
+                    torch.cat([self.start.expand(B, 1, d), self.motion_proj(out[:, :t])], 1)
                 x = x + periodic_positional_encoding(t + 1, d, period, x.device, x.dtype)
                 z_t = self.decoder(x, mem, frame_lengths,
                                    full_bias[:, : t + 1, : t + 1])[:, -1:]
             zs_t = self.infusion.apply(z_t, W, b)
             m_t = self.mesh_decoder(zs_t)                              # (B, 1, 3V)
             z[:, t: t + 1], z_s[:, t: t + 1], out[:, t: t + 1] = z_t, zs_t, m_t
-            x_prev = self.motion_proj(m_t)
+            if self.motion_proj is not None:
+                x_prev = self.motion_proj(m_t)
         return self._output(template, out, z, z_s, A, frame_lengths, s_r, s_a, s_bias, s_hat,
                             None, pi)
 
@@ -666,7 +718,8 @@ class StyleSpeaker(nn.Module):
     def _prepare(self, audio: Tensor, T: int, audio_lengths: Tensor | None,
                  frame_lengths: Tensor, reference_motion: Tensor | None,
                  reference_lengths: Tensor | None, speaker_style: Tensor | None,
-                 alpha: float | None) -> tuple[Tensor, ...]:
+                 alpha: float | None, speaker_ids: Tensor | None = None
+                 ) -> tuple[Tensor, ...]:
         """Audio features, decoder memory and every style quantity for a batch."""
         A = self.encode_audio(audio, T, audio_lengths)                # (B, T, d_a)
         mask = length_mask(frame_lengths, T)[..., None].to(A.dtype)
@@ -675,6 +728,10 @@ class StyleSpeaker(nn.Module):
         if speaker_style is not None:
             s_r = speaker_style.expand(audio.shape[0], -1) if speaker_style.dim() == 1 \
                 else speaker_style
+        elif self.speaker_embedding is not None:      # one-hot baseline: S_r by speaker id
+            ids = speaker_ids if speaker_ids is not None else torch.full(
+                (audio.shape[0],), -1, dtype=torch.long, device=audio.device)
+            s_r = self.embedded_style(ids).to(A.dtype)
         elif reference_motion is not None:
             s_r = self.speaker_style(reference_motion, reference_lengths)
         else:
@@ -682,7 +739,7 @@ class StyleSpeaker(nn.Module):
         s_a = self.audio_extractor(A, frame_lengths)
         s_bias, s_hat = self.enhance_style(s_r, s_a, alpha)
         pi = self.primitive_weights(s_hat)
-        W, b = self.infusion.combine(pi)
+        W, b = self.infusion.combine(pi, s_hat)
         return A, mem, s_r, s_a, s_bias, s_hat, pi, W, b
 
     def _output(self, template: Tensor, motion: Tensor, z: Tensor, z_s: Tensor, A: Tensor,

@@ -382,7 +382,7 @@ class _TrainModule(nn.Module):
     def forward(self, b: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         out = self.model(b["audio"], b["template"], b["reference"], target_motion=b["target"],
                          audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
-                         reference_lengths=b["reference_lengths"])
+                         reference_lengths=b["reference_lengths"], speaker_ids=b["speaker"])
         total, terms = self.criterion(out, b["target"], b["speaker"],
                                       self.model.config.mesh.motion_scale)
         return total, terms, out.speaker_style.detach()
@@ -425,7 +425,7 @@ def _validate(model: StyleSpeaker, loader: _Loader, seqs: Sequence[SequenceInfo]
         b = _collate(items, device)
         out = model(b["audio"], b["template"], b["reference"], target_motion=b["target"],
                     audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
-                    reference_lengths=b["reference_lengths"])
+                    reference_lengths=b["reference_lengths"], speaker_ids=b["speaker"])
         mask = out.frame_mask
         n = int(mask.sum())
         rec_sum += float(reconstruction_loss(out.displacement, b["target"], mask, scale)) * n
@@ -437,7 +437,8 @@ def _validate(model: StyleSpeaker, loader: _Loader, seqs: Sequence[SequenceInfo]
                                  audio_lengths=b["audio_lengths"],
                                  frame_lengths=b["frame_lengths"],
                                  num_frames=b["target"].shape[1],
-                                 reference_lengths=b["reference_lengths"])
+                                 reference_lengths=b["reference_lengths"],
+                                 speaker_ids=b["speaker"])
             lve_cl += _lve_sum(gen.displacement, b["target"], mask, lip) * unit_factor
         frames += n
     res = {"val_rec": rec_sum / frames, "val_trend": tre_sum / frames,
@@ -552,6 +553,8 @@ def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[st
     mcfg = ModelConfig.from_dict(cfg.model.to_dict())
     mcfg.mesh.num_vertices = index.num_vertices
     mcfg.mesh.fps = float(index.fps)
+    if mcfg.style.source == "onehot":          # the baseline's embedding table: K speakers
+        mcfg.style.num_speakers = len(speakers)
     if resume:
         mcfg.mesh.motion_scale = float(info["motion_scale"])
     elif cfg.motion_scale is not None:

@@ -142,8 +142,9 @@ class TestShapesAndPadding:
 
 
 class TestDecoding:
-    def test_kv_cache_equals_full_recomputation(self) -> None:
-        model, b = make_model(), batch([50, 37], [20, 30])
+    @pytest.mark.parametrize("feedback", ["none", "motion"])
+    def test_kv_cache_equals_full_recomputation(self, feedback: str) -> None:
+        model, b = make_model(feedback=feedback), batch([50, 37], [20, 30])
         cached = gen(model, b, use_cache=True)
         full = gen(model, b, use_cache=False)
         assert cached.vertices.shape[1] == 50
@@ -151,14 +152,32 @@ class TestDecoding:
         torch.testing.assert_close(cached.displacement, full.displacement, atol=1e-5, rtol=0)
         torch.testing.assert_close(cached.viseme, full.viseme, atol=1e-5, rtol=0)
 
-    def test_teacher_forcing_on_own_output_equals_generation(self) -> None:
+    @pytest.mark.parametrize("feedback", ["none", "motion"])
+    def test_teacher_forcing_on_own_output_equals_generation(self, feedback: str) -> None:
         """The parallel (training) path fed the generated motion reproduces it: one network."""
-        model, b = make_model(), batch([30, 22], [10, 12])
+        model, b = make_model(feedback=feedback), batch([30, 22], [10, 12])
         g = gen(model, b)
         tf = model(b["audio"], b["template"], b["reference"], target_motion=g.displacement,
                    audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
                    reference_lengths=b["reference_lengths"])
         torch.testing.assert_close(tf.displacement, g.displacement, atol=1e-5, rtol=0)
+
+    def test_no_feedback_ignores_the_target_motion(self) -> None:
+        """feedback "none": Z = D_v(A) — the ground truth is only supervision (S_g), never an
+        input of the decoder, so no style can leak from it; "motion" does read it."""
+        b = batch([20, 16], [10, 12])
+        for feedback, same in (("none", True), ("motion", False)):
+            model = make_model(feedback=feedback)
+            outs = [model(b["audio"], b["template"], b["reference"], target_motion=t,
+                          audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
+                          reference_lengths=b["reference_lengths"])
+                    for t in (b["target"], 3 * b["target"].flip(1))]
+            assert torch.allclose(outs[0].displacement, outs[1].displacement) == same
+        assert make_model(feedback="none").motion_proj is None
+
+    def test_unknown_feedback_refused(self) -> None:
+        with pytest.raises(ConfigError, match="feedback"):
+            tiny_config(feedback="audio")
 
     def test_2000_frames_bounded_memory(self) -> None:
         model = make_model(layers=1)
@@ -264,6 +283,55 @@ class TestInitAndTraining:
         assert torch.equal(o1.vertices, o2.vertices)
         o3 = gen(make_model(seed=4), b)
         assert not torch.equal(o1.vertices, o3.vertices)
+
+
+def ablation_model(**style: object) -> N.StyleSpeaker:
+    """A tiny model with style-config overrides (the ablations), mesh decoder randomised."""
+    cfg = tiny_config().to_dict()
+    cfg["style"].update(style)
+    torch.manual_seed(0)
+    model = N.StyleSpeaker(ModelConfig.from_dict(cfg))
+    torch.nn.init.normal_(model.mesh_decoder.weight, std=0.3)
+    return model.eval()
+
+
+class TestAblations:
+    def test_additive_infusion_starts_as_identity_and_follows_the_style(self) -> None:
+        model, b = ablation_model(infusion="additive"), batch([12, 9], [8, 8])
+        out = gen(model, b)
+        torch.testing.assert_close(out.styled, out.viseme)     # zero-initialised shift
+        assert out.primitive_weights.shape == (2, 1)
+        torch.nn.init.normal_(model.infusion.shift.weight)
+        out = gen(model, b)
+        m = out.frame_mask[..., None].float()
+        shift = model.infusion.shift(out.style)[:, None] * m
+        torch.testing.assert_close(out.styled, out.viseme + shift)
+
+    def test_onehot_baseline_looks_up_speakers_and_ignores_the_reference(self) -> None:
+        model, b = ablation_model(source="onehot", num_speakers=3), batch([10, 10], [6, 6])
+        assert model.speaker_extractor is None
+        torch.nn.init.normal_(model.speaker_embedding)
+        ids = torch.tensor([2, -1])
+        out = gen(model, b, speaker_ids=ids)
+        torch.testing.assert_close(out.speaker_style[0], model.speaker_embedding[2])
+        torch.testing.assert_close(out.speaker_style[1], model.speaker_embedding.mean(0))
+        other = dict(b, reference=torch.randn_like(b["reference"]))
+        torch.testing.assert_close(gen(model, other, speaker_ids=ids).displacement,
+                                   out.displacement)
+        with pytest.raises(ValueError, match="onehot"):
+            model.speaker_style(b["reference"])
+
+    def test_onehot_embedding_starts_at_the_one_hot_codes(self) -> None:
+        model = ablation_model(source="onehot", num_speakers=3)
+        torch.testing.assert_close(model.speaker_embedding.detach(), torch.eye(3, 8))
+
+    @pytest.mark.parametrize("style", [{"source": "onehot"}, {"infusion": "film"},
+                                       {"source": "video"}])
+    def test_bad_ablation_configs_refused(self, style: dict[str, object]) -> None:
+        cfg = tiny_config().to_dict()
+        cfg["style"].update(style)
+        with pytest.raises(ConfigError):
+            ModelConfig.from_dict(cfg)
 
 
 class TestAudio:

@@ -38,13 +38,15 @@ from ...reconstruction.face_model import FaceModel, astronaut_texture, load_face
 from ...reconstruction.render import Light, OrthographicCamera, random_light, render_sequence
 
 __all__ = [
-    "HeadMotion", "HoleCaps", "SyntheticClip", "head_motion", "hole_caps", "render_clip",
-    "compare_reconstruction", "rotation_xyz", "speech_curves",
+    "HeadMotion", "HoleCaps", "SyntheticClip", "head_motion", "hole_caps", "paint_lips",
+    "render_clip", "compare_reconstruction", "rotation_xyz", "speech_curves", "talking_light",
 ]
 
 #: RGB (0..1) of the mouth interior cap.
 MOUTH_INTERIOR: tuple[float, float, float] = (0.22, 0.07, 0.07)
 _STRIPE = 16  # rows of the texture stripe holding the mouth-interior colour
+#: RGB multiplier of :func:`paint_lips` (redder and darker than the skin).
+LIP_TINT: tuple[float, float, float] = (0.80, 0.50, 0.52)
 CANONICAL_TO_IMAGE = np.diag([1.0, -1.0, -1.0])
 
 
@@ -164,6 +166,129 @@ def speech_curves(rng: np.random.Generator, duration_s: float, fps: float,
 
 
 # --------------------------------------------------------------------------------------------
+# appearance: light and lips
+# --------------------------------------------------------------------------------------------
+def talking_light(rng: np.random.Generator | int | None = None, *,
+                  azimuth_deg: float = 60.0, elevation_deg: tuple[float, float] = (-10.0, 45.0),
+                  ) -> Light:
+    """A random key light as in talking-head videos: never from below.
+
+    Azimuth uniform in ±``azimuth_deg`` (0 = from the camera, + = from the viewer's right),
+    elevation uniform in ``elevation_deg`` (+ = from above), colour temperature ±0.15, ambient
+    0.18–0.42, diffuse 0.55–0.90, specular 0–0.27 and shininess ×e^±0.7 around the
+    :class:`~.render.Light` defaults (the spread of :func:`~.render.random_light`).
+    """
+    g = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+    base = Light()
+    az = np.radians(g.uniform(-azimuth_deg, azimuth_deg))
+    el = np.radians(g.uniform(*elevation_deg))
+    direction = (float(np.cos(el) * np.sin(az)), float(np.sin(el)),
+                 float(np.cos(el) * np.cos(az)))
+    warm = float(g.uniform(-0.15, 0.15))
+    return Light(direction=direction, color=(min(1.0, 1.0 + warm), 1.0, min(1.0, 1.0 - warm)),
+                 ambient=float(base.ambient + g.uniform(-0.12, 0.12)),
+                 diffuse=float(base.diffuse + g.uniform(-0.2, 0.15)),
+                 specular=float(max(0.0, base.specular + g.uniform(-0.12, 0.15))),
+                 shininess=float(base.shininess * np.exp(g.uniform(-0.7, 0.7))))
+
+
+def _uv_pixels(fm: FaceModel, shape: tuple[int, ...]) -> np.ndarray:
+    """(V, 2) texel coordinates (x right, y down) of the model's uv in a texture of ``shape``."""
+    H, W = shape[:2]
+    uv = fm.arrays.uv.astype(np.float64)
+    return np.c_[uv[:, 0] * W, (1.0 - uv[:, 1]) * H]
+
+
+def _soft_mask(shape: tuple[int, ...], polys: list[np.ndarray], feather_px: float) -> np.ndarray:
+    """(H, W) float mask in [0, 1]: the filled polygons (texel coordinates), blurred."""
+    import cv2
+
+    m = np.zeros(shape[:2], np.uint8)
+    for poly in polys:
+        cv2.fillPoly(m, [np.round(poly * 16).astype(np.int32)], 255, cv2.LINE_AA, shift=4)
+    out = m.astype(np.float32) / 255.0
+    if feather_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), feather_px)
+    return out
+
+
+def paint_lips(fm: FaceModel, texture: np.ndarray, *, tint: tuple[float, float, float] = LIP_TINT,
+               feather_px: float = 2.5, junction: float = 0.45, junction_px: float = 2.5,
+               mouth: str = "teeth", mouth_color: tuple[float, float, float] = MOUTH_INTERIOR,
+               ) -> np.ndarray:
+    """The texture with visible lips (a copy; uint8 (H, W, 3)).
+
+    - the lip red: the texels of the model's lip triangles (all three vertices in
+      ``regions["lips"]``, between the outer and the inner lip contour) multiplied by
+      ``tint``, with a Gaussian edge of ``feather_px`` texels, so the lip contour shows;
+    - the lip junction: texels within ~``junction_px`` of the inner lip contour darkened by
+      ``junction`` (a closed mouth shows a dark line where the lips meet);
+    - inside the inner contour (texels no face triangle uses; the mouth cap of
+      :func:`hole_caps` with ``mouth="photo"`` shows them): ``mouth="teeth"`` keeps the
+      photo's teeth in a band below the upper lip and fades to ``mouth_color`` toward the
+      lower lip; ``"dark"`` fills ``mouth_color``; ``"photo"`` leaves the photo.
+    """
+    import cv2
+
+    tex = np.asarray(texture)[..., :3].astype(np.float32) / 255.0
+    px = _uv_pixels(fm, tex.shape)
+    lips = set(int(i) for i in fm.regions["lips"])
+    F = np.asarray(fm.arrays.faces, np.int64)
+    lip_tris = [px[f] for f in F if all(int(v) in lips for v in f)]
+    a = _soft_mask(tex.shape, lip_tris, feather_px)[..., None]
+    tex = tex * (1.0 - a + a * np.asarray(tint, np.float32))
+    loop = _mouth_loop(fm)
+    inner = px[loop]
+    hole = _soft_mask(tex.shape, [inner], 1.0)[..., None]
+    photo = tex
+    if junction > 0:  # on the lip side of the inner contour only
+        line = np.zeros(tex.shape[:2], np.uint8)
+        cv2.polylines(line, [np.round(inner * 16).astype(np.int32)], True, 255,
+                      max(1, int(round(junction_px))), cv2.LINE_AA, shift=4)
+        j = cv2.GaussianBlur(line.astype(np.float32) / 255.0, (0, 0), junction_px / 2.0)
+        tex = tex * (1.0 - junction * (j.clip(0, 1)[..., None] * (1.0 - hole)))
+    if mouth != "photo":
+        tex = photo * hole + tex * (1.0 - hole)
+        dark = np.asarray(mouth_color, np.float32)
+        if mouth == "teeth":
+            # vertical position inside the opening: 0 at the upper inner lip, 1 at the lower
+            ys = np.arange(tex.shape[0], dtype=np.float32)[:, None]
+            xs = np.arange(tex.shape[1], dtype=np.float32)[None, :]
+            top = np.interp(xs, *_contour(inner, upper=True))
+            bot = np.interp(xs, *_contour(inner, upper=False))
+            f = ((ys - top) / np.maximum(bot - top, 1.0)).clip(0, 1)
+            w = np.clip((f - 0.35) / 0.3, 0.0, 1.0)[..., None]  # teeth band in the top third
+            fill = tex * 0.85 * (1.0 - w) + dark * w
+        elif mouth == "dark":
+            fill = np.broadcast_to(dark, tex.shape)
+        else:
+            raise ValueError(f"mouth must be 'teeth', 'dark' or 'photo', got {mouth!r}")
+        tex = tex * (1.0 - hole) + fill * hole
+    return np.round(tex.clip(0, 1) * 255.0).astype(np.uint8)
+
+
+def _contour(loop_px: np.ndarray, *, upper: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(x, y) of the upper (smaller y) or lower half of a closed loop, sorted by x."""
+    i0, i1 = int(np.argmin(loop_px[:, 0])), int(np.argmax(loop_px[:, 0]))
+    n = len(loop_px)
+    a = [(i0 + k) % n for k in range((i1 - i0) % n + 1)]
+    b = [(i1 + k) % n for k in range((i0 - i1) % n + 1)]
+    ya, yb = loop_px[a, 1].mean(), loop_px[b, 1].mean()
+    half = a if (ya < yb) == upper else b
+    pts = loop_px[half]
+    pts = pts[np.argsort(pts[:, 0])]
+    return pts[:, 0], pts[:, 1]
+
+
+def _mouth_loop(fm: FaceModel) -> list[int]:
+    """The boundary loop of the mouth opening (contains vertex 13)."""
+    loops = [lp for lp in _boundary_loops(fm.arrays.faces) if 13 in lp]
+    if len(loops) != 1:
+        raise ValueError("face model: no mouth opening containing vertex 13")
+    return loops[0]
+
+
+# --------------------------------------------------------------------------------------------
 # hole caps
 # --------------------------------------------------------------------------------------------
 def _boundary_loops(faces: np.ndarray) -> list[list[int]]:
@@ -243,7 +368,8 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
               mouth_depth_m: float = 0.010,
               mouth_color: tuple[float, float, float] = MOUTH_INTERIOR,
               skirt_m: tuple[float, ...] = (0.02, 0.045),
-              skirt_back_m: tuple[float, ...] = (0.012, 0.035)) -> HoleCaps:
+              skirt_back_m: tuple[float, ...] = (0.012, 0.035),
+              mouth: str = "color") -> HoleCaps:
     """Caps for the eye and mouth holes of ``fm`` (found as boundary loops: the longest loop
     is the face outline; the one containing vertex 13 is the mouth), and a *skirt* around the
     outline.
@@ -254,7 +380,13 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
     least-squares affine map template x, y → uv), so the face does not end at a hard edge on
     the background: the photo's hair, ears and neck surround it as on a real head. Empty
     ``skirt_m`` = no skirt.
+
+    ``mouth="color"``: the mouth cap is one flat ``mouth_color``; ``"photo"``: like the eyes,
+    it shows the texture inside the inner lip contour (see :func:`paint_lips` for a painted
+    mouth interior there).
     """
+    if mouth not in ("color", "photo"):
+        raise ValueError(f"mouth must be 'color' or 'photo', got {mouth!r}")
     tex = astronaut_texture() if texture is None else np.asarray(texture)
     H = tex.shape[0]
     stripe = np.empty((_STRIPE, tex.shape[1], 3), np.uint8)
@@ -269,10 +401,10 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
     loops = _boundary_loops(fm.arrays.faces)
     outline = max(loops, key=len)
     holes = [lp for lp in loops if lp is not outline]
-    mouth = [lp for lp in holes if 13 in lp]
-    if len(mouth) != 1:
+    mouth_loop = [lp for lp in holes if 13 in lp]
+    if len(mouth_loop) != 1:
         raise ValueError("face model: no mouth opening containing vertex 13")
-    ordered = mouth + [lp for lp in holes if 13 not in lp]
+    ordered = mouth_loop + [lp for lp in holes if 13 not in lp]
     faces = [np.asarray(fm.arrays.faces, np.int64)]
     uvs = [uv]
     depths: list[float] = []
@@ -282,8 +414,13 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
         ring = np.arange(n, n + L)
         centre = n + L
         faces.append(np.stack([ring, np.roll(ring, -1), np.full(L, centre)], 1))
-        if i == 0:
+        if i == 0 and mouth == "color":
             uvs.append(np.tile(dark, (L + 1, 1)))
+            depths.append(mouth_depth_m)
+        elif i == 0:  # centre: midway between the inner lips' middle vertices 13 and 14
+            ring_uv = uv[loop]
+            mid = uv[[13, 14]].mean(0, keepdims=True) if 14 in loop else ring_uv.mean(0)[None]
+            uvs.append(np.concatenate([ring_uv, mid], 0))
             depths.append(mouth_depth_m)
         else:
             ring_uv = uv[loop]
@@ -383,7 +520,8 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
                 scale_change: float = 0.05, light_spread: float = 1.0,
                 face_height: float = 0.55, text: str | None = None,
                 fm: FaceModel | None = None, force: bool = False,
-                supersample: int = 2) -> SyntheticClip:
+                supersample: int = 2, light: str | Light = "talking",
+                lips: dict[str, Any] | None = None, mouth: str = "photo") -> SyntheticClip:
     """Render one seeded synthetic talking-face clip and return its ground truth.
 
     Args:
@@ -392,7 +530,15 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
         duration_s, fps, size: clip length, frame rate, (width, height).
         max_yaw_deg, max_pitch_deg, max_roll_deg, translation_m, scale_change: head motion
             (see :func:`head_motion`).
-        light_spread: :func:`~.render.random_light` spread (0 = the default light).
+        light: ``"talking"``: :func:`talking_light` (key light from ±60° azimuth and
+            −10…+45° elevation); ``"random"``: :func:`~.render.random_light` with
+            ``light_spread`` (any direction up to 60° off-axis, including from below); or a
+            :class:`~.render.Light`.
+        light_spread: :func:`~.render.random_light` spread (0 = the default light), with
+            ``light="random"``.
+        lips: keyword arguments of :func:`paint_lips` (``None``: its defaults), or
+            ``{"off": True}`` for the photo's own lips.
+        mouth: :func:`hole_caps` mouth cap (``"photo"``: the painted mouth interior).
         face_height: the neutral face's height as a fraction of the image height.
         text: the sentence (default: three random sentences from ``corpus.text``).
         fm: the face model (default: :func:`load_face_model`, float32).
@@ -406,7 +552,14 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
     motion = head_motion(T, fps, rng, max_yaw_deg=max_yaw_deg, max_pitch_deg=max_pitch_deg,
                          max_roll_deg=max_roll_deg, translation_m=translation_m,
                          scale_change=scale_change)
-    light = random_light(rng, spread=light_spread)
+    if isinstance(light, Light):
+        light_used = light
+    elif light == "talking":
+        light_used = talking_light(rng)
+    elif light == "random":
+        light_used = random_light(rng, spread=light_spread)
+    else:
+        raise ValueError(f"light must be 'talking', 'random' or a Light, got {light!r}")
     grey = float(rng.uniform(0.25, 0.55))
     tint = rng.uniform(-0.05, 0.05, 3)
     background = tuple(float(np.clip(grey + x, 0, 1)) for x in tint)
@@ -414,7 +567,11 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
         ident = torch.as_tensor(identity, dtype=fm.template.dtype)
         template = fm.neutral(ident).cpu().numpy()
         verts = fm(torch.from_numpy(coeffs).to(fm.template.dtype), identity=ident).cpu().numpy()
-    caps = hole_caps(fm)
+    lip_opts = dict(lips or {})
+    texture = astronaut_texture()
+    if not lip_opts.pop("off", False):
+        texture = paint_lips(fm, texture, **lip_opts)
+    caps = hole_caps(fm, texture, mouth=mouth)
     tm = fm.arrays.template
     y_lo, y_hi = float(tm[:, 1].min()), float(tm[:, 1].max())
     camera = OrthographicCamera(center=(0.0, (y_lo + y_hi) / 2.0, 0.0),
@@ -424,18 +581,20 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
         audio = np.pad(audio, (0, int(round(duration_s * utt.sample_rate)) - len(audio)))
     video = render_sequence(caps.extend(verts), caps.faces, fps, out_path,
                             audio=(audio.astype(np.float32), utt.sample_rate), uv=caps.uv,
-                            texture=caps.texture, camera=camera, light=light,
+                            texture=caps.texture, camera=camera, light=light_used,
                             poses=motion.render_poses(), size=size, force=force,
                             background=background, supersample=supersample)
     pose, k = _image_pose(motion, camera, size)
     meta = {"seed": seed, "duration_s": duration_s, "max_yaw_deg": max_yaw_deg,
             "max_pitch_deg": max_pitch_deg, "max_roll_deg": max_roll_deg,
             "translation_m": translation_m, "scale_change": scale_change,
+            "light": light if isinstance(light, str) else "given",
             "light_spread": light_spread, "face_height": face_height,
+            "lips": lips, "mouth": mouth,
             "style": replace(style, identity=[]).to_dict()}
     return SyntheticClip(video=Path(video), fps=fps, size=tuple(size), vertices=verts,
                          template=template, coefficients=coeffs, identity=identity,
-                         motion=motion, pose=pose, px_per_m=k, light=light,
+                         motion=motion, pose=pose, px_per_m=k, light=light_used,
                          background=background, text=spoken,
                          audio=(audio.astype(np.float32), utt.sample_rate), meta=meta)
 

@@ -1,0 +1,304 @@
+"""The offline demo: the whole adaptation workflow on media the demo makes itself.
+
+    paths = run_demo("demo_out", checkpoint="runs/default/best")   # dict name -> Path
+
+What :func:`run_demo` does (``stylespeaker demo`` is a thin call into it), all offline:
+
+1. **Example media** (``<out>/examples/``), generated at run time, never shipped:
+   ``reference.mp4``, a textured talking-face video of a synthetic speaker the training corpus
+   never contains (:func:`~stylespeaker.model.corpus.synthetic_video.render_clip` with seed
+   :data:`REFERENCE_SEED`; the corpus draws its speakers from ``default_rng([seed, 1, k])``
+   streams, never from a plain integer seed), textured with the scikit-image astronaut photo
+   and with its own TTS audio; and ``speech.wav``, espeak-ng speech of *other* sentences in
+   another voice (:func:`make_speech`), with the words in ``speech.txt``.
+2. **Reconstruction** of the reference video → ``reference.npz`` (MeshSequence) and
+   ``reference.json`` (the front end's report), at the checkpoint's frame rate.
+3. **Style extraction** from ``reference.npz`` → ``style.json`` (a StyleFile: S_r, π, the
+   speaker's neutral face).
+4. **Animation** of ``speech.wav`` in that style → ``animation.npz`` (MeshSequence),
+   ``animation.mp4`` (rendered textured, 512×512, with the speech muxed) and
+   ``animation.glb`` (glTF morph-target animation).
+5. **Inspection** → ``inspect.png`` (π heatmap + style map), ``inspect.txt`` (the table
+   ``stylespeaker inspect`` prints) and ``inspect.json`` (its rows).
+6. ``demo.json``: seeds, texts, the checkpoint, frame counts and per-stage wall times.
+
+The checkpoint defaults to the one shipped in the package (:func:`default_checkpoint`); any
+compatible checkpoint works. Nothing is written when the output folder exists without
+``force``, when no checkpoint can be found, or when the checkpoint is unusable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stylespeaker.adapt.extract import CheckpointLike, LoadedModel, Progress, load_model
+from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.reconstruction.fileio import atomic_path
+
+#: seed of the reference speaker (identity, style, sentences, head motion, light)
+REFERENCE_SEED = 7_770_001
+#: seed of the speech sentences (different sentences from the reference's)
+SPEECH_SEED = 7_770_002
+#: the speech's voice: another accent than the reference video's en-us TTS
+SPEECH_VOICE = "en-gb"
+#: default lengths (seconds) and render size
+REFERENCE_S = 7.0
+SPEECH_S = 8.0
+RENDER_SIZE = 512
+
+__all__ = ["REFERENCE_S", "REFERENCE_SEED", "RENDER_SIZE", "SPEECH_S", "SPEECH_SEED",
+           "SPEECH_VOICE", "default_checkpoint", "make_speech", "run_demo"]
+
+
+def default_checkpoint() -> Path:
+    """The checkpoint shipped inside the package (``model/assets/default``).
+
+    Raises:
+        InputError: no ``model.safetensors`` is shipped (the error names ``--checkpoint``).
+    """
+    from importlib import resources
+
+    path = Path(str(resources.files("stylespeaker.model") / "assets" / "default"))
+    if not (path / "model.safetensors").is_file():
+        raise InputError("--checkpoint", "no default checkpoint is shipped in this version yet; "
+                         "pass --checkpoint CKPT_DIR (train one with `stylespeaker train`)")
+    return path
+
+
+def make_speech(out_wav: str | os.PathLike[str], seconds: float = SPEECH_S,
+                seed: int = SPEECH_SEED, avoid: str = "", voice: str = SPEECH_VOICE,
+                force: bool = False) -> tuple[Path, str, float]:
+    """Write a TTS speech wav (16 kHz mono PCM-16) of about ``seconds`` of whole sentences.
+
+    Sentences come from :func:`~stylespeaker.model.corpus.text.sentences` with ``seed``
+    (any sentence contained in ``avoid`` is skipped); sentences are added while the speech
+    stays within ``seconds``. When even the first sentence is longer, the audio is cut at
+    ``seconds`` with a 30 ms fade-out.
+
+    Returns:
+        (the wav path, the text spoken, its duration in seconds).
+
+    Raises:
+        TTSUnavailableError: the ``tts`` extra (espeak-ng) is not installed.
+        InputError: unwritable output, existing output without ``force``.
+    """
+    import soundfile as sf
+
+    from stylespeaker.model.corpus.text import sentences
+    from stylespeaker.model.corpus.tts import VoiceParams, synthesize
+
+    if not seconds > 0:
+        raise InputError("speech", f"duration must be > 0 s, got {seconds}")
+    params = VoiceParams(voice=voice, rate_wpm=165)
+    pool = [s for s in sentences(12, seed=seed, min_words=6, max_words=12) if s not in avoid]
+    chosen: list[str] = []
+    utt = None
+    for s in pool:
+        cand = synthesize(" ".join([*chosen, s]), params, seed=seed)
+        if chosen and cand.duration_s > seconds:
+            break
+        chosen.append(s)
+        utt = cand
+        if cand.duration_s > 0.8 * seconds:
+            break
+    assert utt is not None  # the pool is never empty
+    audio = utt.audio
+    n = int(round(seconds * utt.sample_rate))
+    if len(audio) > n:
+        audio = audio[:n].copy()
+        k = min(n, int(0.03 * utt.sample_rate))
+        audio[n - k:] *= np.linspace(1.0, 0.0, k, dtype=np.float32)
+    with atomic_path(out_wav, force) as tmp:
+        sf.write(tmp, audio, utt.sample_rate, subtype="PCM_16", format="WAV")
+    return Path(out_wav), " ".join(chosen), len(audio) / utt.sample_rate
+
+
+def _stage(progress: Progress | None, stage: str) -> Callable[[int, int], None] | None:
+    """A ``cb(done, total)`` that reports ``progress(stage, done, total)``."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(stage, done, total)
+
+
+def run_demo(out_dir: str | os.PathLike[str], checkpoint: CheckpointLike | LoadedModel | None
+             = None, device: str | torch.device = "auto", force: bool = False,
+             progress: Progress | None = None, *, reference_s: float = REFERENCE_S,
+             speech_s: float = SPEECH_S, size: int = RENDER_SIZE,
+             glb: bool = True) -> dict[str, Path]:
+    """Run the offline demo into ``out_dir`` (see the module docstring for every step).
+
+    Args:
+        out_dir: the output folder; it must not exist unless ``force`` (then files in it are
+            overwritten, nothing else is removed).
+        checkpoint: a checkpoint folder, a training run folder, a loaded ``Checkpoint`` or a
+            :class:`LoadedModel`; default: :func:`default_checkpoint`.
+        device: ``auto`` | ``cpu`` | ``cuda`` (ignored when a LoadedModel is given).
+        force: write into an existing ``out_dir``.
+        progress: ``progress(stage, done, total)``; stages ``examples``, the reconstruction's
+            (``landmarks``, ``fit``, ``resample``), ``references``, ``windows``, ``render``,
+            ``export``, ``inspect``.
+        reference_s: length of the reference video (s).
+        speech_s: the longest the speech may be (s; whole sentences up to that).
+        size: the animation render's size in pixels (square).
+        glb: also write ``animation.glb``.
+
+    Returns:
+        ``{name: path}`` of every output, in the order written: ``reference_video``,
+        ``speech``, ``speech_text``, ``reference``, ``reference_report``, ``style``,
+        ``animation``, ``video``, ``glb`` (if asked), ``inspect_plot``, ``inspect_table``,
+        ``inspect_json``, ``summary``.
+
+    Raises:
+        InputError: existing ``out_dir`` without ``force``, no default checkpoint, an unusable
+            checkpoint or device, TTS unavailable, or a failing step (each names its file).
+    """
+    from stylespeaker.adapt.animate import animate
+    from stylespeaker.adapt.exports import export
+    from stylespeaker.adapt.extract import extract_style
+    from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
+    from stylespeaker.model.corpus.synthetic_video import render_clip
+    from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
+    from stylespeaker.reconstruction.reconstruct import reconstruct_to_file
+    from stylespeaker.reconstruction.render import render_mesh_sequence
+
+    for name, val in (("reference_s", reference_s), ("speech_s", speech_s)):
+        if not 0.5 <= float(val) <= 60.0:
+            raise InputError(name, f"must be in [0.5, 60] s, got {val}")
+    if not 64 <= int(size) <= 2048:
+        raise InputError("size", f"must be in [64, 2048] px, got {size}")
+    out = Path(out_dir)
+    if out.exists() and not force:
+        raise InputError(out, "output exists (use --force to overwrite)")
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+    t_start = time.perf_counter()
+    lm = load_model(checkpoint if checkpoint is not None else default_checkpoint(), device)
+    fps = float(lm.checkpoint.fps)
+    ex = out / "examples"
+    try:
+        ex.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out, f"cannot create the folder: {e.strerror or e}") from None
+    paths: dict[str, Path] = {}
+    times: dict[str, float] = {}
+    clock = [time.perf_counter()]
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        times[name] = round(now - clock[0], 2)
+        clock[0] = now
+
+    # 1. example media
+    if progress is not None:
+        progress("examples", 0, 2)
+    clip = render_clip(ex / "reference.mp4", REFERENCE_SEED, duration_s=float(reference_s),
+                       fps=fps, max_yaw_deg=20.0, max_pitch_deg=8.0, max_roll_deg=4.0,
+                       force=force)
+    paths["reference_video"] = clip.video
+    if progress is not None:
+        progress("examples", 1, 2)
+    wav, speech_text, speech_dur = make_speech(ex / "speech.wav", float(speech_s),
+                                               avoid=clip.text, force=force)
+    paths["speech"] = wav
+    with atomic_path(ex / "speech.txt", force) as tmp:
+        tmp.write_text(speech_text + "\n")
+    paths["speech_text"] = ex / "speech.txt"
+    if progress is not None:
+        progress("examples", 2, 2)
+    lap("examples")
+
+    # 2. reconstruction
+    ref_npz, ref_json = out / "reference.npz", out / "reference.json"
+    ref_seq, report = reconstruct_to_file(clip.video, ref_npz, fps=fps, report_path=ref_json,
+                                          force=force, device=lm.device, progress=progress)
+    paths["reference"], paths["reference_report"] = ref_npz, ref_json
+    lap("reconstruct")
+
+    # 3. style
+    style = extract_style([ref_npz], lm, name="demo_speaker", progress=progress)
+    paths["style"] = style.save(out / "style.json", force=force)
+    lap("extract_style")
+
+    # 4. animation (+ render, + glb)
+    warnings: list[str] = []
+    seq = animate(wav, [style], lm, progress=progress, on_warning=warnings.append)
+    paths["animation"] = export(seq, out / "animation.npz", force=force)
+    lap("animate")
+    kwargs: dict[str, Any] = {}
+    fm = load_face_model()
+    if seq.num_vertices == fm.num_vertices and len(seq.faces):
+        kwargs.update(uv=fm.arrays.uv, texture=astronaut_texture())
+    paths["video"] = render_mesh_sequence(seq, out / "animation.mp4", audio=wav,
+                                          size=int(size), force=force, device=lm.device,
+                                          progress=_stage(progress, "render"), **kwargs)
+    lap("render")
+    if glb:
+        paths["glb"] = export(seq, out / "animation.glb", force=force,
+                              progress=_stage(progress, "export"))
+        lap("glb")
+
+    # 5. inspection
+    if progress is not None:
+        progress("inspect", 0, 1)
+    rows = inspect_styles([paths["style"]], lm, device=lm.device)
+    paths["inspect_plot"] = plot_styles([paths["style"]], lm, out / "inspect.png", force=force,
+                                        device=lm.device)
+    with atomic_path(out / "inspect.txt", force) as tmp:
+        tmp.write_text(format_table(rows) + "\n")
+    paths["inspect_table"] = out / "inspect.txt"
+    with atomic_path(out / "inspect.json", force) as tmp:
+        tmp.write_text(json.dumps(_finite(rows), indent=1) + "\n")
+    paths["inspect_json"] = out / "inspect.json"
+    if progress is not None:
+        progress("inspect", 1, 1)
+    lap("inspect")
+
+    # 6. summary
+    times["total"] = round(time.perf_counter() - t_start, 2)
+    rmse = report.get("reprojection_rmse_px", {})
+    summary = {
+        "tool": "stylespeaker.adapt.demo",
+        "checkpoint": {"name": lm.ref.name, "path": str(lm.checkpoint.path),
+                       "sha256": lm.checkpoint.sha256},
+        "device": str(lm.device),
+        "reference": {"video": str(clip.video), "seed": REFERENCE_SEED,
+                      "duration_s": float(reference_s), "frames": int(ref_seq.num_frames),
+                      "text": clip.text, "detection_rate": report.get("detection_rate"),
+                      "reprojection_rmse_px_median": rmse.get("median")
+                      if isinstance(rmse, dict) else None},
+        "speech": {"wav": str(wav), "seed": SPEECH_SEED, "voice": SPEECH_VOICE,
+                   "duration_s": round(speech_dur, 3), "text": speech_text},
+        "animation": {"frames": int(seq.num_frames), "fps": float(seq.fps),
+                      "alpha": float(seq.meta.get("alpha", 0.1)), "warnings": warnings},
+        "wall_s": times,
+        "outputs": {k: str(v) for k, v in paths.items()},
+    }
+    with atomic_path(out / "demo.json", force) as tmp:
+        tmp.write_text(json.dumps(_finite(summary), indent=1, default=_json_default) + "\n")
+    paths["summary"] = out / "demo.json"
+    return paths
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    return str(x)
+
+
+def _finite(x: Any) -> Any:
+    """``x`` with non-finite floats replaced by None (strict JSON)."""
+    if isinstance(x, (float, np.floating)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
