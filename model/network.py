@@ -657,7 +657,7 @@ class StyleSpeaker(nn.Module):
                  audio_lengths: Tensor | None = None,
                  num_frames: int | None = None, frame_lengths: Tensor | None = None,
                  reference_lengths: Tensor | None = None, alpha: float | None = None,
-                 use_cache: bool = True) -> StyleSpeakerOutput:
+                 use_cache: bool = True, parallel: bool | None = None) -> StyleSpeakerOutput:
         """Autoregressive inference (no gradients): each frame's prediction is the next
         frame's decoder input.
 
@@ -670,6 +670,11 @@ class StyleSpeaker(nn.Module):
             use_cache: True = one cached decoder step per frame (O(T) work per frame, memory
                 linear in T); False = FaceFormer's full recomputation of the whole prefix at
                 every frame (O(T²) per frame; kept as the reference and for benchmarks).
+            parallel: with ``decoder.feedback = "none"`` no frame's input depends on an
+                earlier output, so all frames can be decoded in one causal pass (the same
+                function as stepping, within float rounding; tested). None (default) = do so
+                whenever the feedback is "none"; False = step frame by frame (``use_cache``
+                applies); True with feedback "motion" is an error.
         Returns:
             :class:`StyleSpeakerOutput` (``target_style`` = None).
         """
@@ -685,6 +690,17 @@ class StyleSpeaker(nn.Module):
             audio, T, audio_lengths, frame_lengths, reference_motion, reference_lengths,
             speaker_style, alpha, speaker_ids)
         B, d, period = audio.shape[0], self.config.decoder.d_model, self.config.decoder.period
+        if parallel is None:
+            parallel = self.motion_proj is None
+        if parallel:
+            if self.motion_proj is not None:
+                raise ValueError("parallel decoding needs decoder.feedback 'none'")
+            x = self.start.expand(B, T, d) + periodic_positional_encoding(
+                T, d, period, audio.device, A.dtype)
+            z = self.decoder(x, mem, frame_lengths)
+            z_s = self.infusion.apply(z, W, b)
+            return self._output(template, self.mesh_decoder(z_s), z, z_s, A, frame_lengths,
+                                s_r, s_a, s_bias, s_hat, None, pi)
         pe = periodic_positional_encoding(min(T, period), d, period, audio.device, A.dtype)
         z = A.new_zeros(B, T, d)
         z_s = A.new_zeros(B, T, d)

@@ -145,8 +145,8 @@ class TestDecoding:
     @pytest.mark.parametrize("feedback", ["none", "motion"])
     def test_kv_cache_equals_full_recomputation(self, feedback: str) -> None:
         model, b = make_model(feedback=feedback), batch([50, 37], [20, 30])
-        cached = gen(model, b, use_cache=True)
-        full = gen(model, b, use_cache=False)
+        cached = gen(model, b, use_cache=True, parallel=False)
+        full = gen(model, b, use_cache=False, parallel=False)
         assert cached.vertices.shape[1] == 50
         assert cached.displacement.abs().max() > 0.01  # not trivially zero
         torch.testing.assert_close(cached.displacement, full.displacement, atol=1e-5, rtol=0)
@@ -161,6 +161,17 @@ class TestDecoding:
                    audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
                    reference_lengths=b["reference_lengths"])
         torch.testing.assert_close(tf.displacement, g.displacement, atol=1e-5, rtol=0)
+
+    def test_parallel_decoding_equals_stepping(self) -> None:
+        """feedback "none": one causal pass = the KV-cached frame-by-frame loop."""
+        model, b = make_model(), batch([40, 23], [20, 30])
+        par = gen(model, b)                                   # default: parallel
+        step = gen(model, b, parallel=False)
+        assert par.displacement.abs().max() > 0.01
+        torch.testing.assert_close(par.displacement, step.displacement, atol=1e-5, rtol=0)
+        torch.testing.assert_close(par.styled, step.styled, atol=1e-5, rtol=0)
+        with pytest.raises(ValueError, match="parallel"):
+            gen(make_model(feedback="motion"), b, parallel=True)
 
     def test_no_feedback_ignores_the_target_motion(self) -> None:
         """feedback "none": Z = D_v(A) — the ground truth is only supervision (S_g), never an
@@ -273,7 +284,7 @@ class TestInitAndTraining:
         b = batch([25, 18], [10, 14], dtype=torch.float64)
         out = train_fwd(model, b)
         assert out.vertices.dtype == torch.float64 and out.style.dtype == torch.float64
-        a, f = gen(model, b), gen(model, b, use_cache=False)
+        a, f = gen(model, b, parallel=False), gen(model, b, use_cache=False, parallel=False)
         assert a.vertices.dtype == torch.float64
         torch.testing.assert_close(a.displacement, f.displacement, atol=1e-10, rtol=0)
 
