@@ -1,0 +1,190 @@
+"""Baselines and ablations under one reduced protocol (the analogue of the paper's Tables 2, 4).
+
+    .venv/bin/python benchmarks/ablations.py DATA_DIR --runs RUNS_DIR [--jobs 2] [--epochs 6]
+
+Every variant is trained with the same data, epochs, batch, crops and learning-rate schedule
+(the *reduced protocol*: the default TrainConfig except ``epochs`` and ``lr_decay_epoch`` =
+epochs − 1), then evaluated with the evaluation protocol on Test-A and Test-B, plus a style
+swap on Test-B (each unseen speaker animated with the next unseen speaker's reference: a model
+that adapts has own-style LVE < swapped-style LVE). Variants (config overrides):
+
+- ``full``: StyleSpeaker as shipped (seeds 0, 1, 2);
+- ``onehot``: FaceFormer-style one-hot speaker embedding instead of the reference (unseen
+  speakers: the mean training speaker) (seeds 0, 1, 2);
+- ``no_primitives``: style added to the features (z^s = z + Linear(Ŝ_g)), no primitive table;
+- ``no_sa``: no audio-condition enhancement (α = 0: Ŝ_g = S_r);
+- ``no_trend``: velocity loss (R = 1) instead of the trend loss (R = 5);
+- ``no_local``: plain (global) contrastive loss instead of the local one (k = ∞).
+
+Runs are cached in RUNS_DIR (a finished run with its ``eval.json`` is not redone), trained as
+subprocesses of ``python -m stylespeaker.model.train``, ``--jobs`` at a time with one thread
+each. Writes ``docs/results/ablations.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "onehot": {"model": {"style": {"source": "onehot"}}},
+    "no_primitives": {"model": {"style": {"infusion": "additive"}}},
+    "no_sa": {"model": {"style": {"alpha": 0.0}}},
+    "no_trend": {"loss": {"trend_orders": 1}},
+    "no_local": {"loss": {"lcon_window": None}},
+}
+SEEDS = {"full": (0, 1, 2), "onehot": (0, 1, 2)}
+LABELS = {"full": "StyleSpeaker (full)", "onehot": "one-hot speaker (FaceFormer-style)",
+          "no_primitives": "w/o style primitives", "no_sa": "w/o S_a enhancement",
+          "no_trend": "w/o L_tre (velocity loss)", "no_local": "w/o local contrast (plain)"}
+METRICS = ("lve_mm", "fve_mm", "fdd_abs", "fdtw_mm", "ffe")
+
+
+def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def run_one(data: str, runs: Path, variant: str, seed: int, epochs: int) -> dict[str, Any]:
+    name = f"{variant}_s{seed}"
+    out = runs / name
+    done = out / "eval.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    cfg = merge({"epochs": epochs, "lr_decay_epoch": epochs - 1, "seed": seed,
+                 "num_threads": 1}, VARIANTS[variant])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablation_config.json").write_text(json.dumps(cfg, indent=1))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    t0 = time.time()
+    if not (out / "run" / "best" / "model.safetensors").is_file():
+        subprocess.run([sys.executable, "-m", "stylespeaker.model.train", data, "-o",
+                        str(out / "run"), "--config", str(out / "ablation_config.json"),
+                        "--quiet", "--force"], check=True, env=env)
+    train_s = time.time() - t0
+    res = subprocess.run([sys.executable, __file__, data, "--runs", str(runs), "--evaluate",
+                          str(out / "run" / "best")], check=True, env=env, capture_output=True,
+                         text=True)
+    result = json.loads(res.stdout.strip().splitlines()[-1])
+    result.update(variant=variant, seed=seed, train_wall_s=round(train_s, 1))
+    done.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def evaluate_run(data: str, ckpt_dir: str) -> dict[str, Any]:
+    """Test-A, Test-B and the Test-B style swap of one checkpoint (in this process)."""
+    import torch
+
+    from stylespeaker.model.checkpoint import load_checkpoint
+    from stylespeaker.model.datasets import open_dataset
+    from stylespeaker.model.evaluate import ModelPredictor, PredictionInput, evaluate
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(ckpt_dir)
+    model = ckpt.build_model("cpu").eval()
+    index = open_dataset(data)
+    base = ModelPredictor(model, "cpu", speakers=list(ckpt.speakers))
+    out: dict[str, Any] = {}
+    for split in ("test-a", "test-b"):
+        out[split] = evaluate(base, index, split)["metrics"]
+    seqs = index.split("test-b")
+    subjects = sorted({s.subject for s in seqs})
+    first = {s: min((q for q in seqs if q.subject == s), key=lambda q: q.id) for s in subjects}
+    ref = {s: index.load(r).motion.astype(np.float32) for s, r in first.items()}
+    swap = {s: ref[subjects[(i + 1) % len(subjects)]] for i, s in enumerate(subjects)}
+
+    class Swapped:
+        name, sample_rate = "swapped", base.sample_rate
+
+        def predict(self, inp: PredictionInput) -> np.ndarray:
+            return base.predict(dataclasses.replace(inp,
+                                                    reference_motion=swap[inp.subject]))
+
+    out["test-b-swapped"] = evaluate(Swapped(), index, "test-b")["metrics"]
+    return out
+
+
+def mean_std(values: list[float]) -> str:
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{np.mean(values):.3f} ± {np.std(values, ddof=1):.3f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data")
+    ap.add_argument("--runs", required=True, help="folder for the runs (cached)")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--out", default="docs/results")
+    ap.add_argument("--evaluate", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.evaluate:
+        print(json.dumps(evaluate_run(args.data, args.evaluate)))
+        return
+    runs = Path(args.runs)
+    jobs = [(v, s) for v in VARIANTS for s in SEEDS.get(v, (0,))]
+    t0 = time.time()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(lambda j: run_one(args.data, runs, j[0], j[1], args.epochs),
+                                jobs))
+    wall = time.time() - t0
+    by: dict[str, list[dict[str, Any]]] = {}
+    for r in results:
+        by.setdefault(r["variant"], []).append(r)
+    lines = [
+        "# Baselines and ablations (reduced protocol)", "",
+        f"Generated by `benchmarks/ablations.py {args.data} --runs {args.runs} --epochs "
+        f"{args.epochs}` on {time.strftime('%Y-%m-%d %H:%M')} ({platform.machine()}, "
+        f"{os.cpu_count()} cores); {wall / 60:.1f} min for the runs not cached.", "",
+        f"**Protocol**: the default corpus (`stylespeaker corpus synth`, 36 training + 8 unseen "
+        f"speakers), the default TrainConfig except **{args.epochs} epochs** (lr × 0.25 after "
+        f"epoch {args.epochs - 1}) — the shipped checkpoint trains 50 — same data, crops, "
+        "batch and schedule for every variant; evaluation protocol of docs/metrics.md "
+        "(Test-A: seen speakers, reference = their first training sentence; Test-B: unseen "
+        "speakers, reference = their first Test-B sentence). Mean ± sample std over seeds "
+        "where there are 3 (full model and one-hot baseline), else seed 0. *Swap* = Test-B "
+        "LVE when each unseen speaker is animated with the next unseen speaker's reference: "
+        "own-style LVE below it means the style reference is used.", ""]
+    for split, title in (("test-a", "Test-A (seen speakers)"),
+                         ("test-b", "Test-B (unseen speakers)")):
+        lines += [f"### {title}", "",
+                  "| model | seeds | LVE (mm) ↓ | FVE (mm) ↓ | \\|FDD\\| (mm²) ↓ | FDTW (mm) ↓ "
+                  "| FFE (mm²) ↓ |" + (" swapped-style LVE (mm) |" if split == "test-b"
+                                       else ""),
+                  "|---|---:|---:|---:|---:|---:|---:|" + ("---:|" if split == "test-b"
+                                                           else "")]
+        for v, rs in by.items():
+            cells = [mean_std([r[split][m] for r in rs]) for m in METRICS]
+            if split == "test-b":
+                cells.append(mean_std([r["test-b-swapped"]["lve_mm"] for r in rs]))
+            lines.append(f"| {LABELS[v]} | {len(rs)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "ablations.json").write_text(json.dumps({"epochs": args.epochs, "runs": results},
+                                                   indent=1))
+    md = out / "ablations.md"
+    keep = ""
+    if md.is_file() and "<!-- discussion -->" in md.read_text():
+        keep = md.read_text().split("<!-- discussion -->", 1)[1]
+    md.write_text("\n".join(lines) + "\n<!-- discussion -->" + keep)
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
