@@ -1,4 +1,4 @@
-"""The command line: help, errors as one line with exit 1, render, demo."""
+"""The command line: help, errors as one line with exit 1, render (demo: test_demo.py)."""
 
 from __future__ import annotations
 
@@ -144,18 +144,6 @@ def test_bad_device(small_seq, tmp_path):
     r = runner.invoke(app, ["render", str(small_seq), "-o", str(tmp_path / "o.mp4"),
                             "--device", "tpu"])
     one_error_line(r, "--device")
-
-
-@pytest.mark.slow
-def test_demo_renders_showcase(tmp_path):
-    out = tmp_path / "demo"
-    r = runner.invoke(app, ["demo", "-o", str(out), "-q"])
-    assert r.exit_code == 0, r.output
-    assert (out / "face_model_showcase.mp4").stat().st_size > 10000
-    seq = MeshSequence.load(out / "face_model_showcase.npz")
-    assert seq.coefficients is not None and seq.num_frames > 100
-    r = runner.invoke(app, ["demo", "-o", str(out)])
-    one_error_line(r, out / "face_model_showcase.npz")
 
 
 def test_installed_entry_point():
