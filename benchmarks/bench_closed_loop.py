@@ -1,13 +1,15 @@
 """Closed-loop benchmark of the video → mesh front end (issue 3, "Measured quality bar").
 
 Usage: ``python benchmarks/bench_closed_loop.py [--clips 6] [--seconds 5] [--size 360x288]
-[--out docs/benchmarks] [--keep DIR]``
+[--out docs/benchmarks] [--keep DIR] [--light talking|random] [--no-lips] [--from-json FILE]``
 
 Renders seeded synthetic talking-face videos of the face model with known truth
 (:func:`stylespeaker.model.corpus.synthetic_video.render_clip`: an identity from the model's
 identity basis, rig curves from ``articulate()`` on TTS phoneme timings with blinks and brow
 raises, head yaw turns to ±30°, pitch ±10°, roll ±6°, ±1 cm translation, ±5 % scale, one
-random light per clip, astronaut texture with capped eyes / mouth and a photo skirt), runs
+talking-head light per clip (key light at azimuth ±60°, elevation −10…+45°, varied colour,
+ambient and intensity), astronaut texture with painted lips, capped eyes / mouth (teeth and a
+dark interior) and a photo skirt), runs
 ``reconstruct_video`` on each and compares (:func:`~.synthetic_video.compare_reconstruction`):
 
 - lip-region motion error: RMS of (reconstructed − true) lip-vertex motion (vertices − own
@@ -47,14 +49,18 @@ BARS = {"lip_motion_error": 0.20, "lip_gap_r": 0.95, "rotation_error_deg": 2.0}
 
 
 def run_clip(seed: int, folder: Path, *, seconds: float, size: tuple[int, int],
-             max_yaw_deg: float = 30.0, light_spread: float = 1.0,
-             landmarker: FaceLandmarker | None = None) -> dict[str, Any]:
-    """Render, reconstruct and compare one clip; returns its metrics (and settings)."""
+             max_yaw_deg: float = 30.0, light_spread: float = 1.0, light: str = "talking",
+             lips: bool = True, landmarker: FaceLandmarker | None = None) -> dict[str, Any]:
+    """Render, reconstruct and compare one clip; returns its metrics (and settings).
+
+    ``light="random", lips=False`` renders the clips of the first version of this benchmark
+    (any light direction up to 60° off-axis, the photo's own lips, a flat mouth cap)."""
     fm = load_face_model()
     t0 = time.perf_counter()
     clip = render_clip(folder / f"closed_loop_{seed}.mp4", seed, duration_s=seconds,
                        size=size, max_yaw_deg=max_yaw_deg, light_spread=light_spread, fm=fm,
-                       force=True)
+                       force=True, light=light, lips=None if lips else {"off": True},
+                       mouth="photo" if lips else "color")
     render_s = time.perf_counter() - t0
     seq, report = reconstruct_video(clip.video, device="cpu", landmarker=landmarker,
                                     face_model=fm)
@@ -68,8 +74,10 @@ def run_clip(seed: int, folder: Path, *, seconds: float, size: tuple[int, int],
         "roll_range_deg": [float(clip.motion.roll_deg.min()),
                            float(clip.motion.roll_deg.max())],
         "scale_range": [float(clip.motion.scale.min()), float(clip.motion.scale.max())],
-        "light": {"direction": list(clip.light.direction), "ambient": clip.light.ambient,
-                  "diffuse": clip.light.diffuse, "specular": clip.light.specular},
+        "light": {"direction": list(clip.light.direction), "color": list(clip.light.color),
+                  "ambient": clip.light.ambient, "diffuse": clip.light.diffuse,
+                  "specular": clip.light.specular, "sampler": light},
+        "lips_painted": lips,
         "text": clip.text,
         "detection_rate": report["detection_rate"],
         "reprojection_rmse_px": report["reprojection_rmse_px"]["median"],
@@ -101,6 +109,13 @@ def overall(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "landmark_lip_motion_error_centred": med("landmark_lip_motion_error_centred"),
         "landmark_lip_motion_error_xy": med("landmark_lip_motion_error_xy"),
         "landmark_lip_gap_r": med("landmark_lip_gap_r"),
+        "landmark_lip_motion_error_image": med("landmark_lip_motion_error_image"),
+        "landmark_lip_gap_r_image": med("landmark_lip_gap_r_image"),
+        "lip_motion_rms_mm": med("lip_motion_rms_mm"),
+        "lip_motion_rms_px": med("lip_motion_rms_px"),
+        "lip_motion_axes_mm": {
+            k: [float(np.median([r["lip_motion_axes_mm"][k][c] for r in rows]))
+                for c in range(3)] for k in ("true", "error", "error_centred")},
     }
 
 
@@ -118,25 +133,49 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict
         "from the identity basis; rig curves from `articulate()` on espeak TTS phoneme "
         "timings (jaw, lips, bilabial closures, blinks, brow raises); head yaw "
         "`30° sin(2πt/P + φ)` (P = 0.6–1 × clip, so both ±30° are reached), pitch ≤ 10°, "
-        "roll ≤ 6°, x/y translation ≤ 1 cm, scale ±5 %; one `random_light(spread=1)` and a "
-        "grey background per clip; orthographic camera (the front end's weak-perspective "
-        "model), face = 55 % of the image height. Texture: `astronaut_texture()`; the eye "
-        "holes capped by a fan textured with the photo's own eyes, the mouth by a dark-red "
-        "fan 10 mm behind the lips, and a two-ring 'skirt' around the face outline showing "
-        "the photo's hair, ears and neck (without it MediaPipe misplaced the forehead "
-        "points — the pose's stable points — by ~5 px).", "",
+        "roll ≤ 6°, x/y translation ≤ 1 cm, scale ±5 %; a grey background; orthographic "
+        "camera (the front end's weak-perspective model), face = 55 % of the image height.",
+        "",
+        f"Light (`{settings.get('light', 'talking')}`): "
+        + ("`talking_light()`, one per clip: the key light as in talking-head videos, never "
+           "from below — azimuth uniform in ±60° (0 = from the camera), elevation uniform in "
+           "−10…+45°, colour temperature ±0.15, ambient 0.18–0.42, diffuse 0.55–0.90, "
+           "specular 0–0.27, shininess ×e^±0.7. (The first version used "
+           "`random_light(spread=1)`: any direction up to 60° off-axis, half of the clips lit "
+           "from below, down to −49°.)"
+           if settings.get("light", "talking") == "talking" else
+           "`random_light(spread=1)`, one per clip: any direction up to 60° off-axis "
+           "(including from below), colour, ambient and specular varied."),
+        "",
+        "Texture: `astronaut_texture()`; the eye holes capped by a fan textured with the "
+        "photo's own eyes, and a two-ring 'skirt' around the face outline showing the photo's "
+        "hair, ears and neck (without it MediaPipe misplaced the forehead points — the pose's "
+        "stable points — by ~5 px). "
+        + ("Lips (`paint_lips()`): the lip triangles' texels (between the outer and the inner "
+           "lip contour in the model's uv) tinted ×(0.80, 0.50, 0.52) with a 2.5-texel soft "
+           "edge, a dark line (−45 %) along the inner contour where closed lips meet, and the "
+           "mouth cap (a fan 10 mm behind the lips) textured with the photo's upper teeth "
+           "under the upper lip fading into a dark-red mouth interior."
+           if settings.get("lips", True) else
+           "The photo's own (weak) lip contour; the mouth capped by a flat dark-red fan 10 mm "
+           "behind the lips."),
+        "",
         "Alignment: one constant rotation offset per clip (chordal mean of R_trueᵀ R_rec) "
         "is removed before the rotation error (`raw` = without); the reconstructed motion "
         "(vertices − its own template) is rotated by that offset and scaled to true metres "
         "by s_rec / (k · median σ) (one number per clip, from the poses). Lip motion error "
         "= RMS(rec − true) / RMS(true) over the 80 lip vertices, x/y/z, valid frames; "
         "`centred` removes each vertex's mean motion from both (a constant rest-face "
-        "difference). Gap r: Pearson r of v13.y − v14.y. Ceiling columns: MediaPipe's "
-        "landmarks mapped into the canonical frame with the **true** pose (no fit at all).",
+        "difference). Gap r: Pearson r of v13.y − v14.y. Landmark columns (no fit at all): "
+        "`image` = MediaPipe's lip landmarks against the true mesh's projection in the image "
+        "(x, y px, motion relative to the true template's projection, centred per vertex; "
+        "error / true image motion) and their image gap r; `canonical` = the landmarks "
+        "mapped into the canonical frame with the **true** pose (x/y/z, centred; at ±30° "
+        "yaw MediaPipe's z guess mixes into x).",
         "",
-        "| seed | yaw range ° | light az/el ° | lip motion err | centred | gap r | rot err "
-        "median / p95 ° | raw ° | offset ° | scale a | fit RMSE px | truth RMSE px | "
-        "landmark ceiling: centred / xy / gap r |",
+        "| seed | light az/el ° | lip motion err | centred | gap r | rot err median / p95 ° | "
+        "raw ° | offset ° | scale a | fit RMSE px | truth RMSE px | landmarks image: err / "
+        "gap r | landmarks canonical: err / gap r |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -144,49 +183,86 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict
         d = d / np.linalg.norm(d)
         az, el = np.degrees(np.arctan2(d[0], d[2])), np.degrees(np.arcsin(d[1]))
         lines.append(
-            f"| {r['seed']} | {r['yaw_range_deg'][0]:+.0f} … {r['yaw_range_deg'][1]:+.0f} | "
-            f"{az:+.0f} / {el:+.0f} | {100 * r['lip_motion_error']:.0f} % | "
+            f"| {r['seed']} | {az:+.0f} / {el:+.0f} | {100 * r['lip_motion_error']:.0f} % | "
             f"{100 * r['lip_motion_error_centred']:.0f} % | {r['lip_gap_r']:.3f} | "
             f"{r['rotation_error_deg']['median']:.2f} / {r['rotation_error_deg']['p95']:.2f} | "
             f"{r['rotation_error_raw_deg']['median']:.2f} | {r['rotation_offset_deg']:.1f} | "
             f"{r['scale_ratio']:.3f} | {r['reprojection_rmse_px']:.2f} | "
             f"{r['truth_reprojection_rmse_px']:.2f} | "
+            f"{100 * r['landmark_lip_motion_error_image']:.0f} % / "
+            f"{r['landmark_lip_gap_r_image']:.3f} | "
             f"{100 * r['landmark_lip_motion_error_centred']:.0f} % / "
-            f"{100 * r['landmark_lip_motion_error_xy']:.0f} % / "
             f"{r['landmark_lip_gap_r']:.3f} |")
     s = summary
+    ax = s["lip_motion_axes_mm"]
+    worst = min(rows, key=lambda r: r["lip_gap_r"])
     lines += [
-        f"| **median** | | | {100 * s['lip_motion_error']:.0f} % | "
+        f"| **median** | | {100 * s['lip_motion_error']:.0f} % | "
         f"{100 * s['lip_motion_error_centred']:.0f} % | {s['lip_gap_r']:.3f} | "
         f"{s['rotation_error_deg']['median']:.2f} / {s['rotation_error_deg']['p95']:.2f} | "
         f"{s['rotation_error_raw_deg_median']:.2f} | | | | | "
+        f"{100 * s['landmark_lip_motion_error_image']:.0f} % / "
+        f"{s['landmark_lip_gap_r_image']:.3f} | "
         f"{100 * s['landmark_lip_motion_error_centred']:.0f} % / "
-        f"{100 * s['landmark_lip_motion_error_xy']:.0f} % / {s['landmark_lip_gap_r']:.3f} |",
+        f"{s['landmark_lip_gap_r']:.3f} |",
         "",
         f"Bars (median over clips): lip motion error ≤ 20 %: {yes[ok['lip_motion_error']]}; "
         f"inner-lip gap r ≥ 0.95: {yes[ok['lip_gap_r']]}; rotation error ≤ 2° (median): "
         f"{yes[ok['rotation_error_deg']]}.", "",
-        "## Why the lip bars fail", "",
-        f"- **The landmarks, not the fit.** MediaPipe's landmarks mapped with the *true* pose "
-        f"(no fitting) miss the true lip motion by "
-        f"{100 * s['landmark_lip_motion_error_centred']:.0f} % of its RMS "
-        f"({100 * s['landmark_lip_motion_error_xy']:.0f} % in canonical x, y, which at ±30° "
-        f"yaw still mix in MediaPipe's z) and their inner-lip gap correlates at "
-        f"r = {s['landmark_lip_gap_r']:.2f}. The rig fit in the image's x, y through the "
-        "*true* pose and the *true* speaker template (measured while developing, seeds 0-2: "
-        "lip error 66-95 %, gap r 0.65-0.88) is the ceiling of any landmark fit; the same fit "
-        "on the true mesh's own projection (+0.3 px noise) reaches 14-23 % and r > 0.99, so the "
-        "fit itself would meet the bars. The true mesh reprojects onto MediaPipe's landmarks "
-        "with 2.5-3.7 px RMSE (1.7-2.2 px of it varying over time after a per-frame affine "
-        "map) against a lip motion of ~4 px RMS in the image.",
-        "- **Light from below.** MediaPipe's raw image gap |L13 − L14| follows the true gap "
-        "at r = 0.46-0.76 on the clips lit from below (seeds 0, 1, 3: elevation −27° to −49°) "
-        "and 0.91-0.96 on the others (lag 0, frontal frames alike): the lip contour of the "
-        "photo texture is weak and MediaPipe's face prior shapes it more than the image does.",
+        "## What changed, and why the lip bars still fail", "",
+        "- **Rendering (this version).** The first version of these clips (the same seeds, "
+        "curves and head motion; `--light random --no-lips`) gave lip motion error 77 %, "
+        "gap r 0.810, rotation 1.90° (median of 6 × 5 s). Restricting the key light to "
+        "elevations ≥ −10° and painting the lips and the mouth interior (above) gives the "
+        f"table: {100 * s['lip_motion_error']:.0f} %, r = {s['lip_gap_r']:.3f}, "
+        f"{s['rotation_error_deg']['median']:.2f}°. While developing (seeds 0-2, 3 s): the "
+        "painted lips raised the gap r by 0.03-0.08 on every clip (0.93 / 0.94 / 0.78 → "
+        "0.96 / 0.98 / 0.86, same lights); a stronger tint, no junction line or a plain dark "
+        "mouth interior (no teeth) did no better (teeth best); the light restriction alone "
+        "did not help on those 3-s clips, whose random lights happened to be from above "
+        "(gap r 0.92 / 0.97 / 0.82 → 0.93 / 0.94 / 0.78): what it removes is the clips lit "
+        "from below of the 5-s set (seeds 0, 1, 3 there: r 0.38-0.76). Rendering at "
+        "720x576 instead of 360x288 changed nothing (landmark image error 0.61 / 0.41 vs "
+        "0.61 / 0.43 on seeds 0, 1): MediaPipe resamples the face crop to 192 × 192, so "
+        "360x288 (GRID's size) is kept.",
+        f"- **The landmarks.** MediaPipe's lip landmarks miss the true projected lip motion "
+        f"by {100 * s['landmark_lip_motion_error_image']:.0f} % of its RMS in the image "
+        f"itself (median; the true lip motion is only {s['lip_motion_rms_px']:.1f} px RMS at "
+        "this size), and by 34-38 % on a *frontal, static* head (measured while "
+        "developing: no turns, seeds 0, 1); much of the extra error under ±30° turns is a "
+        "pose-dependent lip bias (a per-coordinate a + b·yaw + c·|yaw| fit removes a third "
+        "to a half of it in the canonical x, y). Their mouth-width motion is damped "
+        "(regression gain of the landmarks' x "
+        "motion on the true 0.3-0.5, y 0.9-1.0). The gap r of the landmarks themselves "
+        f"(image: median {s['landmark_lip_gap_r_image']:.3f}) is what the fit reaches "
+        f"(r = {s['lip_gap_r']:.3f}); the lowest clip (seed {worst['seed']}, "
+        f"r = {worst['lip_gap_r']:.2f}) has the smallest mouth opening (true gap range "
+        f"{worst['lip_gap_range_mm'][0]:.0f} mm).",
+        f"- **Depth and rest face.** Per canonical axis (median over clips), the true lip "
+        f"motion is {ax['true'][0]:.1f} / {ax['true'][1]:.1f} / {ax['true'][2]:.1f} mm RMS "
+        f"(x / y / z) and the error {ax['error'][0]:.1f} / {ax['error'][1]:.1f} / "
+        f"{ax['error'][2]:.1f} mm ({ax['error_centred'][0]:.1f} / "
+        f"{ax['error_centred'][1]:.1f} / {ax['error_centred'][2]:.1f} mm centred): the "
+        "vertical motion is recovered best; the lips' depth motion (pucker, funnel, the lower "
+        "lip moving back as the jaw opens) is invisible to a frontal camera and inferred "
+        "only through the rig from the (damped, biased) x, y landmarks, and is the largest "
+        "error. On the static frontal head the fit still left 65-104 % (centred 55-60 %) "
+        "against a landmark image error of 34-38 %, the z error there being mostly a "
+        "constant offset (up to 4.5 mm: the split between the fitted template and the "
+        "coefficients). A fit to the true projection + 0.3 px noise reaches 14-23 % / r > "
+        "0.99 (first version's analysis), so the bar needs landmarks within a few tenths of "
+        "a pixel of the true lip motion or a fit that constrains the lip depth better; the "
+        "rendering alone does not get there.",
+        f"- **Amplitude and alignment checks.** The true lip motion is "
+        f"{s['lip_motion_rms_mm']:.1f} mm RMS (median; real clips: 2-3.3 mm) with a true "
+        "inner-lip gap range of 7-20 mm, so the relative error is not inflated by "
+        "unrealistically small motion. The comparison is in the truth's frame and scale: the "
+        "rotation offset O (R_rec ≈ R_true O) maps reconstructed canonical points as "
+        "p_true = O p_rec, the scale a comes from the poses only (within 10 % of 1 here), "
+        "and frame j of both is at j / fps (the gap cross-correlation peaks at lag 0).",
         "- **Rotation** (bar met): the pose is fitted in the image's x, y (MediaPipe's z "
-        "weighted 0.01), which removed the 20-25 % yaw gain error of the 3-D alignment; the "
-        "remaining error is a slow, pose-dependent landmark bias (temporal smoothing of the "
-        "fitted rotations does not reduce it), largest on the clips lit from below.", "",
+        "weighted 0.01); the remaining error is a slow, pose-dependent landmark bias "
+        "(temporal smoothing of the fitted rotations does not reduce it).", "",
     ]
     return "\n".join(lines) + "\n"
 
@@ -199,16 +275,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs"
                                           / "benchmarks"))
     ap.add_argument("--keep", default=None, help="folder to keep the rendered videos in")
+    ap.add_argument("--light", default="talking", choices=("talking", "random"),
+                    help="light sampler: talking (key light at elevation -10..+45 deg, the "
+                    "default) or random (any direction up to 60 deg off-axis)")
+    ap.add_argument("--no-lips", action="store_true",
+                    help="the photo's own lips and a flat mouth cap (the first version)")
+    ap.add_argument("--from-json", default=None,
+                    help="only rewrite closed_loop.md from a closed_loop.json of a run")
     a = ap.parse_args(argv)
+    if a.from_json:
+        data = json.loads(Path(a.from_json).read_text(encoding="utf-8"))
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "closed_loop.md").write_text(
+            markdown(data["clips"], data["overall"], data["settings"]), encoding="utf-8")
+        return 0
     size = tuple(int(x) for x in a.size.lower().split("x"))
     assert len(size) == 2
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS") or 0)
+                          or min(2, os.cpu_count() or 1))
     rows = []
     with tempfile.TemporaryDirectory() as tmp, FaceLandmarker() as lmk:
         folder = Path(a.keep) if a.keep else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
         for seed in range(a.clips):
-            m = run_clip(seed, folder, seconds=a.seconds, size=size, landmarker=lmk)
+            m = run_clip(seed, folder, seconds=a.seconds, size=size, landmarker=lmk,
+                         light=a.light, lips=not a.no_lips)
             rows.append(m)
             print(f"seed {seed}: lip err {m['lip_motion_error']:.3f} "
                   f"(centred {m['lip_motion_error_centred']:.3f}, landmark ceiling "
@@ -219,7 +311,7 @@ def main(argv: list[str] | None = None) -> int:
     settings = {"date": dt.date.today().isoformat(),
                 "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                 "torch": torch.__version__, "clips": a.clips, "seconds": a.seconds,
-                "size": list(size), "bars": BARS}
+                "size": list(size), "bars": BARS, "light": a.light, "lips": not a.no_lips}
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "closed_loop.json").write_text(json.dumps(

@@ -1,10 +1,11 @@
 """Closed loop through MediaPipe: a seeded synthetic clip → reconstruct_video → the truth.
 
 The issue-3 bars (lip motion error ≤ 20 %, inner-lip gap r ≥ 0.95, rotation error ≤ 2°) are
-asserted in ``test_closed_loop_bars`` — currently an expected failure: the rotation bar is
-met on the benchmark, but MediaPipe's landmarks on the rendered face miss the mesh's own lip
-motion (docs/benchmarks/closed_loop.md: a rig fit through the *true* pose and template still
-leaves 66-95 % lip error), so no fit of them can meet the lip bars.
+asserted in ``test_closed_loop_bars`` — currently an expected failure: on the benchmark
+(docs/benchmarks/closed_loop.md; talking-head lights, painted lips and teeth) the rotation bar
+is met, the gap r is 0.93 and the lip motion error 62 %: MediaPipe's lip landmarks miss the
+true projected lip motion by ~50 % (34-38 % even on a static frontal head) and the lips' depth
+motion is only inferred through the rig.
 ``test_closed_loop_runs`` pins what does hold, so regressions still show.
 """
 
@@ -19,7 +20,9 @@ import pytest
 from stylespeaker.model.corpus.synthetic_video import (
     compare_reconstruction,
     hole_caps,
+    paint_lips,
     render_clip,
+    talking_light,
 )
 from stylespeaker.reconstruction.reconstruct import reconstruct_video
 
@@ -33,8 +36,7 @@ def _run(tmp: Path) -> dict[str, Any]:
     """One 2 s clip at 360x288 with a moderate (±15°) turn, reconstructed once per session."""
     if "m" not in _CACHE:
         clip = render_clip(tmp / "clip.mp4", SEED, duration_s=2.0, size=(360, 288),
-                           max_yaw_deg=15.0, max_pitch_deg=5.0, max_roll_deg=3.0,
-                           light_spread=0.5)
+                           max_yaw_deg=15.0, max_pitch_deg=5.0, max_roll_deg=3.0)
         seq, report = reconstruct_video(clip.video, device="cpu")
         _CACHE["clip"], _CACHE["report"] = clip, report
         _CACHE["m"] = compare_reconstruction(clip, seq.vertices, seq.template, seq.pose,
@@ -71,18 +73,48 @@ def test_hole_caps_geometry() -> None:
     assert ((caps.uv >= 0) & (caps.uv <= 1)).all()
 
 
+def test_talking_light_range() -> None:
+    """The benchmark's light: key light never from below (elevation −10…+45°, az ±60°)."""
+    rng = np.random.default_rng(0)
+    d = np.array([talking_light(rng).direction for _ in range(500)])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    el, az = np.degrees(np.arcsin(d[:, 1])), np.degrees(np.arctan2(d[:, 0], d[:, 2]))
+    assert el.min() >= -10.0 - 1e-9 and el.max() <= 45.0 + 1e-9
+    assert np.abs(az).max() <= 60.0 + 1e-9 and az.min() < -50 and az.max() > 50
+
+
+def test_paint_lips() -> None:
+    """Painted lips are redder and darker than the photo's; the skin elsewhere is unchanged."""
+    from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
+
+    fm = load_face_model()
+    tex = astronaut_texture()
+    out = paint_lips(fm, tex)
+    assert out.shape == tex.shape and out.dtype == np.uint8
+    H, W = tex.shape[:2]
+    uv = fm.arrays.uv
+    ij = np.c_[((1 - uv[:, 1]) * H).astype(int), (uv[:, 0] * W).astype(int)]
+    lip = ij[fm.regions["upper_lip"]]
+    a, b = tex[lip[:, 0], lip[:, 1]].astype(float), out[lip[:, 0], lip[:, 1]].astype(float)
+    assert b.sum(1).mean() < 0.85 * a.sum(1).mean()  # darker
+    assert (b[:, 0] / b.sum(1)).mean() > (a[:, 0] / a.sum(1)).mean()  # redder
+    far = ij[fm.regions["forehead"]]
+    np.testing.assert_array_equal(out[far[:, 0], far[:, 1]], tex[far[:, 0], far[:, 1]])
+
+
 def test_closed_loop_runs(result: dict[str, Any]) -> None:
     """What the front end achieves on the synthetic clip today (loose, regression guard)."""
     m, report = result["m"], result["report"]
     assert report["detection_rate"] == 1.0
     assert m["valid_frames"] == m["frames"] == result["clip"].num_frames
     assert m["rotation_error_deg"]["median"] < 6.0
-    assert m["lip_gap_r"] > 0.5
+    assert m["lip_gap_r"] > 0.7
     assert 0.8 < m["scale_ratio"] < 1.2
 
 
-@pytest.mark.xfail(reason="MediaPipe landmarks on the rendered face do not follow the mesh's "
-                   "lip motion (lip bars; see docs/benchmarks/closed_loop.md)", strict=False)
+@pytest.mark.xfail(reason="lip bars: MediaPipe's lip landmarks miss ~50 % of the rendered "
+                   "mesh's projected lip motion and the lip depth is only inferred (benchmark: "
+                   "62 % error, gap r 0.93; see docs/benchmarks/closed_loop.md)", strict=False)
 def test_closed_loop_bars(result: dict[str, Any]) -> None:
     """The issue-3 closed-loop bars."""
     m = result["m"]

@@ -4,15 +4,19 @@ A textured face-model speaker (an identity drawn from the model's identity basis
 sentence: rig curves from :func:`~stylespeaker.model.corpus.articulation.articulate` on the
 TTS phoneme timings (jaw, lips, bilabial closures, blinks, brow raises), a smooth head motion
 (yaw turns to ±``max_yaw_deg``, pitch, roll, translation and a scale change), one random light
-per clip. Rendered with :mod:`.render` (orthographic camera = the front end's weak-perspective
-model) into an H.264 mp4 with the TTS audio. Used by the closed-loop benchmark
+per clip (:func:`talking_light`: a key light never from below). Rendered with :mod:`.render`
+(orthographic camera = the front end's weak-perspective model) into an H.264 mp4 with the TTS
+audio. Used by the closed-loop benchmark
 (``benchmarks/bench_closed_loop.py``) and reusable by demos and corpora.
 
 The face model is an open mask with holes at the eyes and the mouth. So that a face detector
 sees a face, the holes are capped (:func:`hole_caps`): each eye by a fan to a point 2 mm
 behind the eye opening's centre, textured from the same photo (its uv = the mean of the
 eyelid-loop uvs: the photo's own eye shows through); the mouth by a fan to a point 10 mm
-behind, in a dark red "mouth interior" colour from a stripe appended to the texture. The
+behind, textured (default) with the mouth interior :func:`paint_lips` paints inside the inner
+lip contour (upper teeth fading into dark red), or in one dark red colour from a stripe
+appended to the texture. :func:`paint_lips` also tints the lips and darkens their junction,
+so that the lip contour shows (the photo's own is weak). The
 caps follow the eyelids and lips in every frame (they are built from the posed mesh's own
 loop vertices), so blinks and mouth opening stay visible. Outside the face: a flat
 background colour.
@@ -655,7 +659,14 @@ def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: 
         landmarks mapped into the true canonical frame with the *true* pose (z shifted per
         frame to the truth's on the stable points, MediaPipe z being relative):
         ``landmark_lip_motion_error_centred`` (all axes), ``landmark_lip_motion_error_xy``
-        (x, y only; both centred like ``lip_motion_error_centred``) and ``landmark_lip_gap_r``.
+        (x, y only; both centred like ``lip_motion_error_centred``) and ``landmark_lip_gap_r``;
+        and in the image itself (no MediaPipe z, no canonical mapping): the landmarks' lip
+        motion against the true projection's (both relative to the true template's projection
+        and centred per vertex), ``landmark_lip_motion_error_image`` / ``lip_motion_rms_px``
+        (the true image motion) / ``landmark_lip_gap_r_image``.
+
+        ``lip_motion_axes_mm``: the true motion's and the error's RMS per canonical axis (x,
+        y, z; ``error_centred`` after the per-vertex means), the parts of the bar's number.
     """
     from ...reconstruction.face_model import build_face_model_arrays
 
@@ -709,6 +720,17 @@ def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: 
                                                          centred_t[..., :2])
         gl = (x[:, i, 1] - x[:, j, 1])[ok]
         extra["landmark_lip_gap_r"] = float(np.corrcoef(gap_t, gl)[0, 1])
+        # in the image itself (no MediaPipe z): landmark − true projection of the template,
+        # against the true projection's motion, both centred per vertex
+        q0 = (np.einsum("tij,vj->tvi", P_true[:, :3, :3], clip.template.astype(np.float64))
+              + P_true[:, None, :3, 3])
+        mt = (q[:, lips, :2] - q0[:, lips, :2])[ok]
+        mlm = (L[:, lips, :2] - q0[:, lips, :2])[ok]
+        mt, mlm = mt - mt.mean(0), mlm - mlm.mean(0)
+        extra["landmark_lip_motion_error_image"] = _rel_rms(mlm - mt, mt)
+        extra["lip_motion_rms_px"] = float(np.sqrt(np.mean(mt ** 2)))
+        extra["landmark_lip_gap_r_image"] = float(np.corrcoef(
+            (q[:, i, 1] - q[:, j, 1])[ok], (L[:, i, 1] - L[:, j, 1])[ok])[0, 1])
     return {
         **extra,
         "frames": int(n), "valid_frames": int(ok.sum()),
@@ -719,6 +741,12 @@ def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: 
         "lip_motion_error_metric": _rel_rms(rec_m - true_m, true_m),
         "lip_motion_error_centred": _rel_rms(centred_r - centred_t, centred_t),
         "lip_motion_rms_mm": float(1000 * np.sqrt(np.mean(true_m ** 2))),
+        "lip_motion_axes_mm": {
+            "true": [float(1000 * np.sqrt(np.mean(true_m[..., c] ** 2))) for c in range(3)],
+            "error": [float(1000 * np.sqrt(np.mean((a * rec_m - true_m)[..., c] ** 2)))
+                      for c in range(3)],
+            "error_centred": [float(1000 * np.sqrt(np.mean((centred_r - centred_t)[..., c] ** 2)))
+                              for c in range(3)]},
         "lip_gap_r": r,
         "lip_gap_range_mm": [float(1000 * np.ptp(gap_t)), float(1000 * np.ptp(gap_r))],
     }
