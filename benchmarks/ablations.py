@@ -72,9 +72,10 @@ def run_one(data: str, runs: Path, variant: str, seed: int, epochs: int) -> dict
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     t0 = time.time()
     if not (out / "run" / "best" / "model.safetensors").is_file():
+        again = "--resume" if (out / "run" / "train_state.json").is_file() else "--force"
         subprocess.run([sys.executable, "-m", "stylespeaker.model.train", data, "-o",
                         str(out / "run"), "--config", str(out / "ablation_config.json"),
-                        "--quiet", "--force"], check=True, env=env)
+                        "--quiet", again], check=True, env=env)
     train_s = time.time() - t0
     res = subprocess.run([sys.executable, __file__, data, "--runs", str(runs), "--evaluate",
                           str(out / "run" / "best")], check=True, env=env, capture_output=True,
