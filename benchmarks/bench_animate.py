@@ -93,30 +93,41 @@ def child_env(threads: int) -> dict[str, str]:
     return env
 
 
-def run_child(cmd: list[str], threads: int) -> dict[str, Any]:
-    """Run ``cmd``; wall time and the child's peak RSS (``ru_maxrss`` from ``os.wait4``).
+LAUNCHER = r"""
+import json, os, sys, time
+t0 = time.perf_counter()
+pid = os.posix_spawn(sys.argv[2], sys.argv[2:], dict(os.environ))
+_, status, usage = os.wait4(pid, 0)
+with open(sys.argv[1], "w") as f:
+    json.dump({"wall_s": time.perf_counter() - t0, "maxrss_kb": usage.ru_maxrss,
+               "rc": os.waitstatus_to_exitcode(status)}, f)
+"""
 
-    Started with ``os.posix_spawn`` (glibc: vfork semantics, no copy of this process's
-    memory): a forked child's ``ru_maxrss`` would include this (large) process's RSS at the
-    fork, which exec does not reset."""
+
+def run_child(cmd: list[str], threads: int) -> dict[str, Any]:
+    """Run ``cmd``; wall time and its peak RSS (``ru_maxrss`` from ``os.wait4``).
+
+    Linux keeps the ``ru_maxrss`` of the process image before ``exec`` (a fork or vfork of
+    the parent), so a child spawned straight from this large process reports at least this
+    process's RSS. The child is therefore started by a small launcher (``python -S``, a few
+    MB), whose own RSS is the floor of the number instead."""
     exe = cmd[0] if os.path.isabs(cmd[0]) else shutil.which(cmd[0])
     if exe is None:
         raise RuntimeError(f"{cmd[0]}: not found")
     with tempfile.TemporaryDirectory() as tmp:
-        out_p, err_p = os.path.join(tmp, "out"), os.path.join(tmp, "err")
+        res_p, out_p, err_p = (os.path.join(tmp, n) for n in ("res", "out", "err"))
         flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC
-        t0 = time.perf_counter()
-        pid = os.posix_spawn(exe, cmd, child_env(threads), file_actions=[
+        pid = os.posix_spawn(sys.executable, [sys.executable, "-S", "-c", LAUNCHER, res_p,
+                                              exe, *cmd[1:]], child_env(threads), file_actions=[
             (os.POSIX_SPAWN_OPEN, 1, out_p, flags, 0o600),
             (os.POSIX_SPAWN_OPEN, 2, err_p, flags, 0o600)])
-        _, status, usage = os.wait4(pid, 0)
-        wall = time.perf_counter() - t0
+        _, status, _ = os.wait4(pid, 0)
         stdout, stderr = Path(out_p).read_text(), Path(err_p).read_text()
-    rc = os.waitstatus_to_exitcode(status)
-    if rc != 0:
-        raise RuntimeError(f"{shlex.join(cmd)} failed ({rc}):\n{stderr[-2000:]}")
+        res = json.loads(Path(res_p).read_text()) if os.path.exists(res_p) else {"rc": -1}
+    if os.waitstatus_to_exitcode(status) != 0 or res["rc"] != 0:
+        raise RuntimeError(f"{shlex.join(cmd)} failed ({res['rc']}):\n{stderr[-2000:]}")
     # Linux reports ru_maxrss in KiB
-    return {"wall_s": wall, "peak_rss_mb": usage.ru_maxrss * 1024 / 1e6,
+    return {"wall_s": res["wall_s"], "peak_rss_mb": res["maxrss_kb"] * 1024 / 1e6,
             "stdout": stdout.strip()}
 
 
@@ -265,7 +276,9 @@ def markdown(r: dict[str, Any]) -> str:
                      f"{met if goal else '(' + met + ')'} |")
     lines += [
         "", "## Peak memory (goal < 1.5 GB for 10 minutes)", "",
-        "A fresh child process per row; peak RSS = the child's `ru_maxrss` (`os.wait4`). "
+        "A fresh child process per row (started by a small launcher, so the number is not "
+        "inflated by the benchmark's own RSS); peak RSS = the child's `ru_maxrss` "
+        "(`os.wait4`). "
         "`load only` imports the package and loads the model (the floor of every row).", "",
         "| child | speech | wall | peak RSS | VmHWM (read by the child at its end) | goal met |",
         "|---|---|---|---|---|---|",
