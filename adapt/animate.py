@@ -154,7 +154,7 @@ def generate_motion(samples: np.ndarray, style: np.ndarray, lm: LoadedModel, alp
     ov = min(max(int(round(overlap_s * fps)), 0), W - 1)
     spans = windows(num_frames, W, ov)
     V = lm.checkpoint.num_vertices
-    acc = np.zeros((num_frames, V, 3), np.float64)
+    acc = np.zeros((num_frames, V, 3), np.float32)   # float32: 10 min = 100 MB, not 200
     wsum = np.zeros(num_frames, np.float64)
     s_r = torch.as_tensor(np.asarray(style), dtype=dtype, device=dev)[None]
     zero = torch.zeros(V, 3, dtype=dtype, device=dev)
@@ -166,17 +166,18 @@ def generate_motion(samples: np.ndarray, style: np.ndarray, lm: LoadedModel, alp
         n = b - a
         out = model.generate(x, zero, speaker_style=s_r, num_frames=n,
                              frame_lengths=torch.tensor([n]), alpha=float(alpha))
-        disp = out.displacement[0].double().cpu().numpy()
+        disp = out.displacement[0].float().cpu().numpy()
         w = np.ones(n)
         if a > 0:   # fade in over the overlap with the previous window
             w[:ov] = np.arange(1, ov + 1) / (ov + 1)
         if b < num_frames:   # fade out over the overlap with the next window
             w[n - ov:] = np.minimum(w[n - ov:], np.arange(ov, 0, -1) / (ov + 1))
-        acc[a:b] += w[:, None, None] * disp
+        acc[a:b] += w.astype(np.float32)[:, None, None] * disp
         wsum[a:b] += w
         if progress is not None:
             progress("windows", k + 1, len(spans))
-    return (acc / wsum[:, None, None]).astype(np.float32)
+    acc /= wsum.astype(np.float32)[:, None, None]
+    return acc
 
 
 def animate(audio: AudioLike, styles: StyleLike | Sequence[StyleLike],
