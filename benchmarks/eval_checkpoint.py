@@ -62,7 +62,11 @@ def main() -> None:
               "docs/metrics.md, reference protocol per ARCHITECTURE.md (Test-A: a training "
               "sentence of the speaker; Test-B: one fixed sentence per unseen speaker, not "
               "scored).", ""]
-    (out / f"{name}.md").write_text("\n".join(header + lines))
+    md = out / f"{name}.md"
+    notes = ""   # hand-written discussion below the marker survives a rerun
+    if md.is_file() and "<!-- notes -->" in md.read_text():
+        notes = md.read_text().split("<!-- notes -->", 1)[1]
+    md.write_text("\n".join(header + lines) + "\n<!-- notes -->" + notes)
     print("\n".join(header + lines))
 
 
