@@ -16,10 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+import soundfile as sf
 import torch
 
 from stylespeaker.adapt.animate import animate
@@ -36,6 +40,48 @@ REAL = ROOT.parent / "shared" / "data" / "real" / "video"
 
 def gap(v: np.ndarray) -> np.ndarray:
     return v[:, 13, 1] - v[:, 14, 1]
+
+
+def loudness_r(speech: Audio, gap_gt: np.ndarray, fps: float) -> float:
+    """Pearson r of the speech's RMS loudness (40 ms windows at the frame times, dB) with the
+    pseudo ground truth's inner-lip gap."""
+    x, sr = speech.samples.astype(np.float64), speech.sample_rate
+    half = int(0.02 * sr)
+    env = []
+    for t in range(len(gap_gt)):
+        c = int(round(t / fps * sr))
+        w = x[max(0, c - half): c + half]
+        env.append(10 * np.log10(np.mean(w ** 2) + 1e-10) if len(w) else -100.0)
+    env = np.asarray(env)
+    if env.std() == 0 or gap_gt.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(env, gap_gt)[0, 1])
+
+
+def cli_commands(clip: Path | None, checkpoint: str) -> dict[str, float]:
+    """Wall time of each CLI command on one clip, each a fresh process (start-up included)."""
+    if clip is None:
+        return {}
+    exe = str(Path(sys.executable).with_name("stylespeaker"))
+    ck = ["--checkpoint", checkpoint]
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory() as d:
+        wav = Path(d) / "speech.wav"
+        samples, sr = extract_audio(clip, sr=16000)
+        sf.write(wav, samples, sr)
+        steps = [("reconstruct", ["reconstruct", str(clip), "-o", f"{d}/ref.npz"]),
+                 ("extract-style", ["extract-style", f"{d}/ref.npz", "-o", f"{d}/style.json",
+                                    *ck]),
+                 ("animate (.npz)", ["animate", str(wav), "--style", f"{d}/style.json", "-o",
+                                     f"{d}/out.npz", *ck]),
+                 ("animate (.mp4)", ["animate", str(wav), "--style", f"{d}/style.json", "-o",
+                                     f"{d}/out.mp4", *ck]),
+                 ("inspect", ["inspect", f"{d}/style.json", "--plot", f"{d}/p.png", *ck])]
+        for name, argv in steps:
+            t = time.time()
+            subprocess.run([exe, *argv, "-q"], check=True, capture_output=True)
+            out[f"cli_{name}_s"] = time.time() - t
+    return out
 
 
 def main() -> None:
@@ -68,11 +114,12 @@ def main() -> None:
         halves[clip.name] = (style, speech, second)
     rows = []
     names = list(halves)
-    for i, name in enumerate(names):
+    for name in names:
         style, speech, gt = halves[name]
-        other = halves[names[(i + 1) % len(names)]][0]
-        row = {"clip": name, "frames": gt.num_frames}
-        for label, st in (("own", style), ("other", other)):
+        row: dict = {"clip": name, "frames": gt.num_frames}
+        others = []
+        for j, other_name in enumerate([name] + [n for n in names if n != name]):
+            st = halves[other_name][0]
             t = time.time()
             pred = animate(speech, [st], lm, on_warning=lambda m: None)
             timing["animate_s"] += time.time() - t
@@ -81,16 +128,26 @@ def main() -> None:
             gm = gt.vertices[:T] - gt.template
             g_pred, g_gt = gap(pred.vertices[:T]), gap(gt.vertices[:T])
             r = float(np.corrcoef(g_pred, g_gt)[0, 1]) if g_pred.std() > 0 else float("nan")
-            row[f"{label}_gap_r"] = r
-            row[f"{label}_lve_mm"] = M.lve(gm * 1000, pm * 1000, lips)
+            lve = M.lve(gm * 1000, pm * 1000, lips)
+            if j == 0:
+                row["own_gap_r"], row["own_lve_mm"] = r, lve
+                row["loudness_gap_r"] = loudness_r(speech, g_gt, gt.fps)
+            else:
+                others.append((r, lve))
+        row["other_gap_r"] = float(np.nanmean([o[0] for o in others]))
+        row["other_lve_mm"] = float(np.mean([o[1] for o in others]))
+        row["own_rank"] = 1 + sum(o[1] < row["own_lve_mm"] for o in others)
         rows.append(row)
     own_r = float(np.nanmean([r["own_gap_r"] for r in rows]))
     own_lve = float(np.mean([r["own_lve_mm"] for r in rows]))
     other_lve = float(np.mean([r["other_lve_mm"] for r in rows]))
+    loud_r = float(np.nanmean([r["loudness_gap_r"] for r in rows]))
+    timing.update(cli_commands(clips[-1] if clips else None, args.checkpoint))
     result = {"date": time.strftime("%Y-%m-%d %H:%M"), "checkpoint": args.checkpoint,
               "machine": f"{platform.machine()}, torch {torch.__version__}, 1 thread",
               "rows": rows, "mean_own_gap_r": own_r, "mean_own_lve_mm": own_lve,
-              "mean_other_lve_mm": other_lve, "bar_gap_r": own_r >= 0.35,
+              "mean_other_lve_mm": other_lve, "mean_loudness_gap_r": loud_r,
+              "bar_gap_r": own_r >= 0.35,
               "bar_own_below_other": own_lve < other_lve, "timing_s": timing,
               "wall_s": time.time() - t0}
     out = Path(args.out)
@@ -101,19 +158,29 @@ def main() -> None:
              f"({result['machine']}); checkpoint `{args.checkpoint}`.", "",
              "Per clip: first half (video) → style; second half's audio → animation; the "
              "front end's reconstruction of the second half is the pseudo ground truth. "
-             "*own* = the clip's own style, *other* = the next clip's style.", "",
-             "| clip | frames | gap r (own) | gap r (other) | LVE mm (own) | LVE mm (other) |",
-             "|---|---|---|---|---|---|"]
+             "*own* = the clip's own style; *other* = the mean over the styles of the "
+             f"{len(names) - 1} other clips; *rank* = the own style's place among all "
+             f"{len(names)} styles by LVE (1 = best); *loudness r* = the correlation of the "
+             "speech's RMS loudness envelope with the pseudo ground truth's gap (the "
+             "scale a model must beat).", "",
+             "| clip | frames | gap r (own) | gap r (other) | loudness r | LVE mm (own) | "
+             "LVE mm (other) | own rank |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['clip']} | {r['frames']} | {r['own_gap_r']:.3f} | "
-                     f"{r['other_gap_r']:.3f} | {r['own_lve_mm']:.2f} | "
-                     f"{r['other_lve_mm']:.2f} |")
+                     f"{r['other_gap_r']:.3f} | {r['loudness_gap_r']:.3f} | "
+                     f"{r['own_lve_mm']:.2f} | {r['other_lve_mm']:.2f} | {r['own_rank']} |")
     lines += ["", f"Mean inner-lip gap correlation (own style): **{own_r:.3f}** (bar ≥ 0.35: "
               f"**{'met' if own_r >= 0.35 else 'not met'}**). Mean LVE own {own_lve:.2f} mm vs "
               f"other {other_lve:.2f} mm (bar own < other: "
               f"**{'met' if own_lve < other_lve else 'not met'}**).", "",
-              "Wall time per command (all clips): " + ", ".join(
-                  f"{k} {v:.1f} s" for k, v in timing.items()), ""]
+              f"Loudness alone: mean r = {loud_r:.3f}.", "",
+              "Wall time (API, all clips): " + ", ".join(
+                  f"{k} {v:.1f} s" for k, v in timing.items() if not k.startswith("cli_")),
+              "", "Wall time of each CLI command (a fresh process each, one clip, "
+              "`" + (clips[-1].name if clips else "-") + "`): " + ", ".join(
+                  f"`{k[4:-2]}` {v:.1f} s" for k, v in timing.items() if k.startswith("cli_")),
+              ""]
     (out / "real_media.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
