@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from stylespeaker.adapt.extract import CheckpointLike, LoadedModel, Progress, load_model
+from stylespeaker.model.checkpoint import default_checkpoint
 from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.fileio import atomic_path
 
@@ -56,21 +57,6 @@ RENDER_SIZE = 512
 
 __all__ = ["REFERENCE_S", "REFERENCE_SEED", "RENDER_SIZE", "SPEECH_S", "SPEECH_SEED",
            "SPEECH_VOICE", "default_checkpoint", "make_speech", "run_demo"]
-
-
-def default_checkpoint() -> Path:
-    """The checkpoint shipped inside the package (``model/assets/default``).
-
-    Raises:
-        InputError: no ``model.safetensors`` is shipped (the error names ``--checkpoint``).
-    """
-    from importlib import resources
-
-    path = Path(str(resources.files("stylespeaker.model") / "assets" / "default"))
-    if not (path / "model.safetensors").is_file():
-        raise InputError("--checkpoint", "no default checkpoint is shipped in this version yet; "
-                         "pass --checkpoint CKPT_DIR (train one with `stylespeaker train`)")
-    return path
 
 
 def make_speech(out_wav: str | os.PathLike[str], seconds: float = SPEECH_S,

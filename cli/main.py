@@ -217,8 +217,8 @@ def render(
 
 def default_checkpoint() -> Path:
     """The checkpoint shipped inside the package (``model/assets/default``); InputError naming
-    ``--checkpoint`` when none is shipped (:func:`stylespeaker.adapt.demo.default_checkpoint`)."""
-    from stylespeaker.adapt.demo import default_checkpoint as shipped
+    ``--checkpoint`` when none is shipped (``model.checkpoint.default_checkpoint``)."""
+    from stylespeaker.model.checkpoint import default_checkpoint as shipped
 
     return shipped()
 

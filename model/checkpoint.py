@@ -389,6 +389,29 @@ def is_finite_number(x: Any) -> bool:
 
 
 __all__ = ["CONFIG", "METRICS", "STATE", "STATE_JSON", "WEIGHTS", "Checkpoint",
+           "default_checkpoint", "shipped_checkpoint_dir",
            "load_checkpoint", "load_optimizer_tensors", "load_train_state",
            "optimizer_tensors", "resolve_checkpoint_dir", "save_checkpoint", "save_train_state",
            "sha256_file"]
+
+
+def shipped_checkpoint_dir() -> Path:
+    """Where the package's default checkpoint lives (``model/assets/default``)."""
+    from importlib import resources
+
+    return Path(str(resources.files("stylespeaker.model") / "assets" / "default"))
+
+
+def default_checkpoint() -> Path:
+    """The checkpoint shipped inside the package (trained on the default synthetic corpus;
+    ``docs/results/default.md``).
+
+    Raises:
+        InputError: no ``model.safetensors`` is shipped (the error names ``--checkpoint``).
+    """
+    path = shipped_checkpoint_dir()
+    if not (path / "model.safetensors").is_file():
+        raise InputError("--checkpoint", "no default checkpoint is shipped in this installation; "
+                         "pass --checkpoint CKPT_DIR (train one with `stylespeaker train`)")
+    return path
+

@@ -20,7 +20,7 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from stylespeaker.adapt import demo as demo_mod
-from stylespeaker.adapt.demo import default_checkpoint, make_speech, run_demo
+from stylespeaker.adapt.demo import make_speech, run_demo
 from stylespeaker.adapt.style_file import load_style
 from stylespeaker.cli.main import app
 from stylespeaker.reconstruction.errors import InputError
@@ -45,14 +45,6 @@ def _one_thread():
 def ckpt(tiny_run) -> Path:
     pytest.importorskip("espeakng_loader")
     return tiny_run / "best"
-
-
-def _has_default() -> bool:
-    try:
-        default_checkpoint()
-    except InputError:
-        return False
-    return True
 
 
 def check_outputs(paths: dict[str, Path], out: Path) -> None:
@@ -170,8 +162,10 @@ def test_cli_demo(ckpt, tmp_path, monkeypatch):
     assert r.stdout == ""
 
 
-@pytest.mark.skipif(_has_default(), reason="a default checkpoint is shipped")
-def test_cli_demo_without_default_checkpoint(tmp_path):
+def test_cli_demo_without_default_checkpoint(tmp_path, monkeypatch):
+    import stylespeaker.model.checkpoint as C
+
+    monkeypatch.setattr(C, "shipped_checkpoint_dir", lambda: tmp_path / "nothing")
     out = tmp_path / "never"
     r = runner.invoke(app, ["demo", "-o", str(out)])
     assert r.exit_code == 1
