@@ -132,6 +132,8 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=6)
     ap.add_argument("--out", default="docs/results")
+    ap.add_argument("--only", help="comma-separated variants to run (default: all); the "
+                    "table is written from every cached run")
     ap.add_argument("--evaluate", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.evaluate:
@@ -139,10 +141,13 @@ def main() -> None:
         return
     runs = Path(args.runs)
     jobs = [(v, s) for v in VARIANTS for s in SEEDS.get(v, (0,))]
+    only = set(args.only.split(",")) if args.only else set(VARIANTS)
     t0 = time.time()
     with ThreadPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(lambda j: run_one(args.data, runs, j[0], j[1], args.epochs),
-                                jobs))
+        list(pool.map(lambda j: run_one(args.data, runs, j[0], j[1], args.epochs),
+                      [j for j in jobs if j[0] in only]))
+    results = [json.loads((runs / f"{v}_s{s}" / "eval.json").read_text()) for v, s in jobs
+               if (runs / f"{v}_s{s}" / "eval.json").is_file()]
     wall = time.time() - t0
     by: dict[str, list[dict[str, Any]]] = {}
     for r in results:
