@@ -121,7 +121,8 @@ class StyleConfig:
             extractor on a reference motion. ``"onehot"``: FaceFormer's baseline — a learned
             embedding per training speaker (initialised at the one-hot codes); an unseen
             speaker gets the mean training speaker.
-        num_speakers: K, the training speakers of ``"onehot"`` (0 otherwise).
+        num_speakers: K, the training speakers of ``"onehot"`` (0 otherwise; training fills
+            it in from the data, and the network refuses ``"onehot"`` with 0).
     """
 
     d_s: int = 64
@@ -212,8 +213,7 @@ class ModelConfig:
                                            f"{', '.join(INFUSION_KINDS)}, not {s.infusion!r}"),
             (s.source in STYLE_SOURCES, f"style.source must be one of "
                                         f"{', '.join(STYLE_SOURCES)}, not {s.source!r}"),
-            (s.source != "onehot" or s.num_speakers >= 1,
-             "style.num_speakers >= 1 is required when style.source is 'onehot'"),
+            (s.num_speakers >= 0, "style.num_speakers must be >= 0"),
             (m.num_vertices >= 1 and m.fps > 0 and m.motion_scale > 0,
              "mesh.num_vertices >= 1, mesh.fps > 0 and mesh.motion_scale > 0"),
         ]

@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .audio import ConvBlock, build_audio_encoder, frames_for_samples, length_mask
-from .config import DecoderConfig, ModelConfig, StyleConfig
+from .config import ConfigError, DecoderConfig, ModelConfig, StyleConfig
 
 # ───────────────────────────── positional encoding and masks ─────────────────────────────
 
@@ -532,6 +532,9 @@ class StyleSpeaker(nn.Module):
         self.speaker_extractor = StyleExtractor(V3, sc) if sc.source == "reference" else None
         self.speaker_embedding = None
         if sc.source == "onehot":
+            if sc.num_speakers < 1:
+                raise ConfigError("<model config>", "style.num_speakers >= 1 is required when "
+                                                    "style.source is 'onehot'")
             emb = torch.zeros(sc.num_speakers, sc.d_s)
             k = min(sc.num_speakers, sc.d_s)
             emb[torch.arange(k), torch.arange(k)] = 1.0

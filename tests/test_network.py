@@ -336,13 +336,19 @@ class TestAblations:
         model = ablation_model(source="onehot", num_speakers=3)
         torch.testing.assert_close(model.speaker_embedding.detach(), torch.eye(3, 8))
 
-    @pytest.mark.parametrize("style", [{"source": "onehot"}, {"infusion": "film"},
-                                       {"source": "video"}])
+    @pytest.mark.parametrize("style", [{"infusion": "film"}, {"source": "video"},
+                                       {"num_speakers": -1}])
     def test_bad_ablation_configs_refused(self, style: dict[str, object]) -> None:
         cfg = tiny_config().to_dict()
         cfg["style"].update(style)
         with pytest.raises(ConfigError):
             ModelConfig.from_dict(cfg)
+
+    def test_onehot_needs_its_speakers(self) -> None:
+        cfg = tiny_config().to_dict()
+        cfg["style"]["source"] = "onehot"          # a valid config: training fills K in
+        with pytest.raises(ConfigError, match="num_speakers"):
+            N.StyleSpeaker(ModelConfig.from_dict(cfg))
 
 
 class TestAudio:
