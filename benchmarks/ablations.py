@@ -14,7 +14,9 @@ that adapts has own-style LVE < swapped-style LVE). Variants (config overrides):
 - ``no_primitives``: style added to the features (z^s = z + Linear(Ŝ_g)), no primitive table;
 - ``no_sa``: no audio-condition enhancement (α = 0: Ŝ_g = S_r);
 - ``no_trend``: velocity loss (R = 1) instead of the trend loss (R = 5);
-- ``no_local``: plain (global) contrastive loss instead of the local one (k = ∞).
+- ``no_local``: plain (global) contrastive loss instead of the local one (k = ∞);
+- ``feedback_motion``: the decoder reads the previous frame's motion (FaceFormer), trained
+  with teacher forcing — the design the shipped model left (docs/model.md).
 
 Runs are cached in RUNS_DIR (a finished run with its ``eval.json`` is not redone), trained as
 subprocesses of ``python -m stylespeaker.model.train``, ``--jobs`` at a time with one thread
@@ -44,11 +46,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "no_sa": {"model": {"style": {"alpha": 0.0}}},
     "no_trend": {"loss": {"trend_orders": 1}},
     "no_local": {"loss": {"lcon_window": None}},
+    "feedback_motion": {"model": {"decoder": {"feedback": "motion"}}},
 }
 SEEDS = {"full": (0, 1, 2), "onehot": (0, 1, 2)}
 LABELS = {"full": "StyleSpeaker (full)", "onehot": "one-hot speaker (FaceFormer-style)",
           "no_primitives": "w/o style primitives", "no_sa": "w/o S_a enhancement",
-          "no_trend": "w/o L_tre (velocity loss)", "no_local": "w/o local contrast (plain)"}
+          "no_trend": "w/o L_tre (velocity loss)", "no_local": "w/o local contrast (plain)",
+          "feedback_motion": "FaceFormer feedback, teacher-forced"}
 METRICS = ("lve_mm", "fve_mm", "fdd_abs", "fdtw_mm", "ffe")
 
 
