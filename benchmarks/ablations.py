@@ -146,7 +146,6 @@ def main() -> None:
     runs = Path(args.runs)
     jobs = [(v, s) for v in VARIANTS for s in SEEDS.get(v, (0,))]
     only = set(args.only.split(",")) if args.only else set(VARIANTS)
-    t0 = time.time()
     with ThreadPoolExecutor(args.jobs) as pool:
         list(pool.map(lambda j: run_one(args.data, runs, j[0], j[1], args.epochs),
                       [j for j in jobs if j[0] in only]))
