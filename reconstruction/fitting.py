@@ -132,6 +132,9 @@ class FitOptions:
     pose_reweight: bool = True
     pose_noise_px: float = 0.5
     shape_rounds: int = 4
+    l1: float = 0.0
+    lip_axis_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    rest_quantile: float | None = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -461,7 +464,8 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
                       vertex_weights: Tensor, lo: Tensor, hi: Tensor, ridge: Tensor,
                       template_ref: Tensor, template_prior: float, times: Tensor,
                       lam: float, dt_ref: float, iters: int,
-                      x0: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                      x0: Tensor | None = None, l1: Tensor | None = None,
+                      group: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Template τ and bounded coefficients C of all frames with a per-frame data metric.
 
     Minimises over τ (V, 3) free and lo ≤ C ≤ hi:
@@ -495,16 +499,31 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
     """
     T, V, _ = X.shape
     w = frame_weights.to(X)
+    if G.dim() == 3:
+        G = G[:, None]
+    if group is None:
+        group = torch.zeros(V, dtype=torch.long, device=X.device)
+    groups = [torch.nonzero(group == g).flatten() for g in range(G.shape[1])]
+    K = shapes.shape[0]
     Sw = shapes * vertex_weights[None, :, None]
-    Mab = torch.einsum("kva,lvb->abkl", Sw, shapes)  # (3, 3, K, K)
-    Ht = torch.einsum("tab,abkl->tkl", G, Mab)  # per-frame data Hessians
-    GX = torch.einsum("tab,tvb->tva", G, X)
-    b = torch.einsum("kva,tva->tk", Sw, GX)
-    Gbar = torch.einsum("t,tab->ab", w, G)
-    ev, U = torch.linalg.eigh(Gbar)
-    dinv = 1.0 / (vertex_weights[:, None] * ev[None] + template_prior)  # (V, 3) in U's basis
-    rhs0 = vertex_weights[:, None] * torch.einsum("t,tva->va", w, GX) \
-        + template_prior * template_ref
+    Ht = X.new_zeros(T, K, K)  # per-frame data Hessians
+    b = X.new_zeros(T, K)
+    rhs0 = template_prior * template_ref
+    dinv = X.new_zeros(V, 3)  # in each group's eigenbasis of Ḡ
+    parts = []
+    for g, idx in enumerate(groups):
+        Gg = G[:, g]
+        Mab = torch.einsum("kva,lvb->abkl", Sw[:, idx], shapes[:, idx])  # (3, 3, K, K)
+        Ht = Ht + torch.einsum("tab,abkl->tkl", Gg, Mab)
+        GX = torch.einsum("tab,tvb->tva", Gg, X[:, idx])
+        b = b + torch.einsum("kva,tva->tk", Sw[:, idx], GX)
+        ev, U = torch.linalg.eigh(torch.einsum("t,tab->ab", w, Gg))
+        vw = vertex_weights[idx]
+        dinv[idx] = 1.0 / (vw[:, None] * ev[None] + template_prior)
+        rhs0 = rhs0.index_add(0, idx, vw[:, None] * torch.einsum("t,tva->va", w, GX))
+        parts.append((idx, U, (w[:, None, None] * Gg).reshape(T, 9), Gg.reshape(T, 9),
+                      shapes[:, idx].permute(1, 0, 2).reshape(len(idx), 3 * K),  # [v, (k, b)]
+                      Sw[:, idx].permute(0, 2, 1).reshape(3 * K, len(idx))))  # [(k, a), v]
     Hbar = torch.einsum("t,tkl->kl", w, Ht) / w.sum()
     smooth = lam > 0 and T >= 3
     if smooth:
@@ -518,22 +537,31 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
     L = float((w * (h_t + ridge.max())).max()) \
         + lam * q_max * float(torch.linalg.eigvalsh(Hbar).max())
 
-    K = shapes.shape[0]
-    wG9 = (w[:, None, None] * G).reshape(T, 9)
-    G9 = G.reshape(T, 9)
-    S_vkb = shapes.permute(1, 0, 2).reshape(V, 3 * K)  # [v, (k, b)]
-    Sw_kav = Sw.permute(0, 2, 1).reshape(3 * K, V)  # [(k, a), v]
+    def cross(Y: Tensor) -> Tensor:
+        """Σ_v w_v S_vᵀ G_t τ_v(Y) per frame: the template's part of the gradient (T, K)."""
+        out = Y.new_zeros(Y.shape)
+        tau = []
+        for idx, U, wG9, _, S_vkb, _ in parts:
+            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
+            rhs = rhs0[idx] - vertex_weights[idx, None] * (S_vkb @ Q)
+            tau.append(((rhs @ U) * dinv[idx]) @ U.T)
+        for (_, _, _, G9, _, Sw_kav), tg in zip(parts, tau):
+            out = out + G9 @ (Sw_kav @ tg).reshape(K, 9).T  # N [k, (a, b)]
+        return out
 
     def template_of(Y: Tensor) -> Tensor:
-        Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
-        rhs = rhs0 - vertex_weights[:, None] * (S_vkb @ Q)
-        return ((rhs @ U) * dinv) @ U.T
+        tau = X.new_zeros(V, 3)
+        for idx, U, wG9, _, S_vkb, _ in parts:
+            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)
+            rhs = rhs0[idx] - vertex_weights[idx, None] * (S_vkb @ Q)
+            tau[idx] = ((rhs @ U) * dinv[idx]) @ U.T
+        return tau
 
+    l1v = torch.zeros_like(ridge) if l1 is None else l1
     x = (x0 if x0 is not None else torch.zeros_like(b)).clamp(lo, hi)
     y, tk = x, 1.0
     for _ in range(iters):
-        N = (Sw_kav @ template_of(y)).reshape(K, 9)  # [k, (a, b)]
-        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + G9 @ N.T - b + ridge * y)
+        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + cross(y) - b + ridge * y + l1v)
         if smooth:
             grad = grad + lam * _apply_dt(om[:, None] * _apply_d(y, a, bb, c), a, bb, c) @ Hbar
         x_new = (y - grad / L).clamp(lo, hi)
@@ -654,18 +682,26 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
 
     H3 = torch.einsum("kva,lva->kl", shapes * w_v[None, :, None], shapes)
     rare = torch.tensor([n in opt.rare_shapes for n in fm.shape_names], device=dev)
-    ridge = opt.ridge * float(torch.diagonal(H3).mean()) \
-        * torch.where(rare, opt.rare_ridge, 1.0).to(dtype)
+    hmean = float(torch.diagonal(H3).mean())
+    ridge = opt.ridge * hmean * torch.where(rare, opt.rare_ridge, 1.0).to(dtype)
+    l1 = opt.l1 * hmean * torch.ones_like(ridge)
     dt_ref = float((tt[1:] - tt[:-1]).median())
     lam = smoothness_weight(opt.smooth_hz, dt_ref)
     fw = torch.where(ok, 1.0, opt.invalid_weight).to(dtype)
     mu = opt.template_prior * float(fw.sum())
+    lip_axes = torch.tensor(opt.lip_axis_weights, dtype=dtype, device=dev)
+    if bool((lip_axes == 1).all()):
+        group_axes, group = [axis_w], None
+    else:
+        group_axes = [axis_w, axis_w * lip_axes]
+        group = torch.zeros(V, dtype=torch.long, device=dev)
+        group[torch.as_tensor(fm.regions["lips"], device=dev)] = 1
 
     def solve(iters: int, C0: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         X = _to_canonical(P, R, s_t, t)
-        G = torch.einsum("tai,a,taj->tij", R, axis_w, R)
+        G = torch.stack([torch.einsum("tai,a,taj->tij", R, aw, R) for aw in group_axes], 1)
         tau, C = projected_rig_fit(X, G, fw, shapes, w_v, lo, hi, ridge, template0, mu, tt,
-                                   lam, dt_ref, iters, C0)
+                                   lam, dt_ref, iters, C0, l1, group)
         return X, tau, C
 
     # 3-4. speaker template + expressions, pose re-solved against the speaker's face
@@ -693,7 +729,10 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
     # The rest face: every shape at its lower bound in at least one detected frame (moves a
     # constant between template and rig; the vertices are unchanged). Taken on the smoothed
     # curves, whose minimum is far less biased by landmark noise than per-frame fits.
-    rest = C[ok].min(0).values - lo
+    if opt.rest_quantile is None:
+        rest = torch.zeros_like(lo)
+    else:
+        rest = (torch.quantile(C[ok], opt.rest_quantile, dim=0) - lo).clamp_min(0.0)
     template = template + torch.einsum("k,kvc->vc", rest, shapes)
     C = C - rest
 
