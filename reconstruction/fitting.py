@@ -25,7 +25,8 @@ Fitting steps (:func:`fit_track`):
 2. the pose refined in the image (:func:`refine_pose`: scaled orthographic, Gauss-Newton on a
    kornia axis-angle increment, all frames at once);
 3. the speaker's template and per-frame rig coefficients through the fitted pose
-   (:func:`projected_rig_fit`: the image residual of template + rig, lips weighted higher,
+   (:func:`projected_rig_fit`: the image residual of template + rig, lips weighted higher
+   and without MediaPipe's z,
    bounds, ridge (stronger on shapes rarely used in speech), temporal smoothness, a weak
    prior toward the model template);
 4. pose re-solved against the speaker's own face *with its current expression*, alternated
@@ -75,7 +76,10 @@ class FitOptions:
 
     Attributes:
         lip_weight: data weight of the lip vertices relative to the rest of the face (1).
-        ridge: Tikhonov weight on the coefficients, relative to the mean diagonal of AᵀA.
+        ridge: Tikhonov weight on the coefficients (a prior toward the rest face), relative
+            to the mean diagonal of AᵀA. 0.05: on the closed-loop clips (MediaPipe on rendered
+            faces) the weak 1e-3 let every shape absorb landmark noise and bias (lip motion
+            error 62 % → 45 %, gap r 0.932 → 0.941, 6 clips × 5 s).
         smooth_hz: cut-off (Hz, -6 dB) of the temporal smoothness term: a second-difference
             penalty on the rig motion; None or 0 = off. 10 Hz keeps speech articulation
             (syllables ~4-5 Hz) and removes landmark jitter.
@@ -110,10 +114,14 @@ class FitOptions:
         pose_noise_px: the floor of that weighting (pixels).
         shape_rounds: per pose round, alternations of the pose and the pose points' own 3-D
             shape (structure from motion of the pose points, expression held).
+        lip_axis_weights: image-axis (x, y, z) multipliers of ``(1, 1, z_weight)`` for the lip
+            vertices in the rig fit; (1, 1, 0): MediaPipe's lip z is not used at all, the lip
+            depth comes from the rig's coupled shapes and the head turns (closed loop: lip
+            error 46 % → 45 %; lip x down-weighted to 0.5 or lip z × 10 were worse).
     """
 
     lip_weight: float = 3.0
-    ridge: float = 1e-3
+    ridge: float = 0.05
     smooth_hz: float | None = 10.0
     invalid_weight: float = 0.1
     pose_rounds: int = 2
@@ -132,9 +140,7 @@ class FitOptions:
     pose_reweight: bool = True
     pose_noise_px: float = 0.5
     shape_rounds: int = 4
-    l1: float = 0.0
-    lip_axis_weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    rest_quantile: float | None = 0.0
+    lip_axis_weights: tuple[float, float, float] = (1.0, 1.0, 0.0)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -464,8 +470,8 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
                       vertex_weights: Tensor, lo: Tensor, hi: Tensor, ridge: Tensor,
                       template_ref: Tensor, template_prior: float, times: Tensor,
                       lam: float, dt_ref: float, iters: int,
-                      x0: Tensor | None = None, l1: Tensor | None = None,
-                      group: Tensor | None = None) -> tuple[Tensor, Tensor]:
+                      x0: Tensor | None = None, group: Tensor | None = None
+                      ) -> tuple[Tensor, Tensor]:
     """Template τ and bounded coefficients C of all frames with a per-frame data metric.
 
     Minimises over τ (V, 3) free and lo ≤ C ≤ hi:
@@ -479,10 +485,12 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
     through the pose), so s² (y − x_t)ᵀ G_t (y − x_t) is the weighted image residual.
     τ is eliminated exactly in every FISTA step (per vertex a 3 × 3 solve that shares one
     eigenbasis, Ḡ = Σ ω_t G_t), so each step costs O(T K² + V K): no (T, V) products.
+    Vertex groups (``group``) may have their own metric G_tg (e.g. the lips without the
+    image z); each group has its own eigenbasis.
 
     Args:
         X: (T, V, 3) canonical landmarks (metres).
-        G: (T, 3, 3) data metric per frame.
+        G: (T, 3, 3) data metric per frame, or (T, n_groups, 3, 3) one per vertex group.
         frame_weights: (T,) ω_t.
         shapes: (K, V, 3) S.
         vertex_weights: (V,) w_v.
@@ -493,6 +501,7 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
         times, lam, dt_ref: the smoothness term (see :func:`smooth_bounded_fit`).
         iters: FISTA iterations.
         x0: (T, K) warm start.
+        group: (V,) int64 group of each vertex (indexes G's second axis); default all 0.
 
     Returns:
         template (V, 3) and coefficients (T, K).
@@ -537,31 +546,26 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
     L = float((w * (h_t + ridge.max())).max()) \
         + lam * q_max * float(torch.linalg.eigvalsh(Hbar).max())
 
-    def cross(Y: Tensor) -> Tensor:
-        """Σ_v w_v S_vᵀ G_t τ_v(Y) per frame: the template's part of the gradient (T, K)."""
-        out = Y.new_zeros(Y.shape)
-        tau = []
-        for idx, U, wG9, _, S_vkb, _ in parts:
-            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
-            rhs = rhs0[idx] - vertex_weights[idx, None] * (S_vkb @ Q)
-            tau.append(((rhs @ U) * dinv[idx]) @ U.T)
-        for (_, _, _, G9, _, Sw_kav), tg in zip(parts, tau):
-            out = out + G9 @ (Sw_kav @ tg).reshape(K, 9).T  # N [k, (a, b)]
-        return out
-
     def template_of(Y: Tensor) -> Tensor:
         tau = X.new_zeros(V, 3)
         for idx, U, wG9, _, S_vkb, _ in parts:
-            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)
+            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
             rhs = rhs0[idx] - vertex_weights[idx, None] * (S_vkb @ Q)
             tau[idx] = ((rhs @ U) * dinv[idx]) @ U.T
         return tau
 
-    l1v = torch.zeros_like(ridge) if l1 is None else l1
+    def cross(Y: Tensor) -> Tensor:
+        """Σ_v w_v S_vᵀ G_t τ_v(Y) per frame: the template's part of the gradient (T, K)."""
+        tau = template_of(Y)
+        out = Y.new_zeros(Y.shape)
+        for idx, _, _, G9, _, Sw_kav in parts:
+            out = out + G9 @ (Sw_kav @ tau[idx]).reshape(K, 9).T  # N [k, (a, b)]
+        return out
+
     x = (x0 if x0 is not None else torch.zeros_like(b)).clamp(lo, hi)
     y, tk = x, 1.0
     for _ in range(iters):
-        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + cross(y) - b + ridge * y + l1v)
+        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + cross(y) - b + ridge * y)
         if smooth:
             grad = grad + lam * _apply_dt(om[:, None] * _apply_d(y, a, bb, c), a, bb, c) @ Hbar
         x_new = (y - grad / L).clamp(lo, hi)
@@ -684,7 +688,6 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
     rare = torch.tensor([n in opt.rare_shapes for n in fm.shape_names], device=dev)
     hmean = float(torch.diagonal(H3).mean())
     ridge = opt.ridge * hmean * torch.where(rare, opt.rare_ridge, 1.0).to(dtype)
-    l1 = opt.l1 * hmean * torch.ones_like(ridge)
     dt_ref = float((tt[1:] - tt[:-1]).median())
     lam = smoothness_weight(opt.smooth_hz, dt_ref)
     fw = torch.where(ok, 1.0, opt.invalid_weight).to(dtype)
@@ -701,7 +704,7 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
         X = _to_canonical(P, R, s_t, t)
         G = torch.stack([torch.einsum("tai,a,taj->tij", R, aw, R) for aw in group_axes], 1)
         tau, C = projected_rig_fit(X, G, fw, shapes, w_v, lo, hi, ridge, template0, mu, tt,
-                                   lam, dt_ref, iters, C0, l1, group)
+                                   lam, dt_ref, iters, C0, group=group)
         return X, tau, C
 
     # 3-4. speaker template + expressions, pose re-solved against the speaker's face
@@ -729,10 +732,7 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
     # The rest face: every shape at its lower bound in at least one detected frame (moves a
     # constant between template and rig; the vertices are unchanged). Taken on the smoothed
     # curves, whose minimum is far less biased by landmark noise than per-frame fits.
-    if opt.rest_quantile is None:
-        rest = torch.zeros_like(lo)
-    else:
-        rest = (torch.quantile(C[ok], opt.rest_quantile, dim=0) - lo).clamp_min(0.0)
+    rest = C[ok].min(0).values - lo
     template = template + torch.einsum("k,kvc->vc", rest, shapes)
     C = C - rest
 

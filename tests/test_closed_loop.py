@@ -114,7 +114,7 @@ def test_closed_loop_runs(result: dict[str, Any]) -> None:
 
 @pytest.mark.xfail(reason="lip bars: MediaPipe's lip landmarks miss ~50 % of the rendered "
                    "mesh's projected lip motion and the lip depth is only inferred (benchmark: "
-                   "62 % error, gap r 0.93; see docs/benchmarks/closed_loop.md)", strict=False)
+                   "45 % error, gap r 0.941; see docs/benchmarks/closed_loop.md)", strict=False)
 def test_closed_loop_bars(result: dict[str, Any]) -> None:
     """The issue-3 closed-loop bars."""
     m = result["m"]

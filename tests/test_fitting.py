@@ -112,13 +112,40 @@ def test_closed_loop_other_identity(fm):
 
 
 def test_smoothing_reduces_jitter(fm):
+    """The smoothness term acts on the rig's mesh motion (what it penalises). With the
+    default ridge (0.05) the coefficients are already regularised (their jitter is 0.034
+    without smoothing vs 0.089 at ridge 1e-3), so the smoothing's own effect is measured on
+    the lip vertices; on these kinked curves (clipped sines) it costs a little accuracy."""
     d = synth(noise=0.6, seed=2)
+    lips = fm.regions["lips"]
     raw = fit_track(d["lm"], None, d["times"], fm, FitOptions(smooth_hz=None))
     smooth = fit_track(d["lm"], None, d["times"], fm)
-    jitter = [float(np.abs(np.diff(f.coefficients, 2, axis=0)).mean()) for f in (raw, smooth)]
-    assert jitter[1] < 0.8 * jitter[0]
-    # the smoothed curve is not worse against the truth
-    assert np.abs(smooth.coefficients - d["C"]).mean() <= np.abs(raw.coefficients - d["C"]).mean()
+    jitter = [float(np.abs(np.diff(f.vertices[:, lips], 2, axis=0)).mean()) for f in (raw, smooth)]
+    assert jitter[1] < 0.9 * jitter[0]
+    # the smoothed curve is not much worse against the truth
+    err = [float(np.abs(f.coefficients - d["C"]).mean()) for f in (raw, smooth)]
+    assert err[1] <= 1.1 * err[0]
+    # with the old weak ridge, smoothing also reduces the coefficients' own jitter
+    weak = [fit_track(d["lm"], None, d["times"], fm, FitOptions(ridge=1e-3, smooth_hz=h))
+            for h in (None, 10.0)]
+    jc = [float(np.abs(np.diff(f.coefficients, 2, axis=0)).mean()) for f in weak]
+    assert jc[1] < 0.8 * jc[0]
+
+
+def test_vertex_groups_match_one_metric(fm):
+    """The lips' own data metric (``lip_axis_weights``): two groups with the same weights give
+    the single-metric fit; dropping the lips' z changes the fit only a little here (exact
+    landmarks: their z agrees with x, y)."""
+    d = synth(T=40, noise=0.3)
+    one = fit_track(d["lm"], None, d["times"], fm, FitOptions(lip_axis_weights=(1.0, 1.0, 1.0)))
+    two = fit_track(d["lm"], None, d["times"], fm,
+                    FitOptions(lip_axis_weights=(1.0, 1.0, 1.0 + 1e-9)))
+    np.testing.assert_allclose(two.coefficients, one.coefficients, atol=1e-5)
+    np.testing.assert_allclose(two.template, one.template, atol=1e-7)
+    no_z = fit_track(d["lm"], None, d["times"], fm)
+    assert FitOptions().lip_axis_weights == (1.0, 1.0, 0.0)
+    assert np.abs(no_z.vertices - one.vertices).max() < 1e-3  # < 1 mm
+    assert lip_motion_error(fm, d, no_z) < 0.25
 
 
 def test_coefficients_bounded_and_residual_flag(fm):
