@@ -143,10 +143,27 @@ def main() -> None:
     other_lve = float(np.mean([r["other_lve_mm"] for r in rows]))
     loud_r = float(np.nanmean([r["loudness_gap_r"] for r in rows]))
     timing.update(cli_commands(clips[-1] if clips else None, args.checkpoint))
+    # where the real references land in the style space, against the training centres
+    S = np.array([halves[n][0].speaker_style for n in names])
+    P = np.array([halves[n][0].primitive_weights for n in names])
+    mu = lm.checkpoint.centres.numpy()
+
+    def pair(X: np.ndarray) -> float:
+        return float(np.mean([np.linalg.norm(a - b) for i, a in enumerate(X)
+                              for b in X[i + 1:]]))
+
+    space = {"real_norm": float(np.linalg.norm(S, axis=1).mean()),
+             "centre_norm": float(np.linalg.norm(mu, axis=1).mean()),
+             "real_pairwise": pair(S), "centre_pairwise": pair(mu),
+             "real_dominant_primitives": sorted({int(i) for i in P.argmax(1)}),
+             "centre_dominant_primitives": len({int(i) for i in
+                                                lm.model.primitive_weights(
+                                                    lm.checkpoint.centres).argmax(1)})}
     result = {"date": time.strftime("%Y-%m-%d %H:%M"), "checkpoint": args.checkpoint,
               "machine": f"{platform.machine()}, torch {torch.__version__}, 1 thread",
               "rows": rows, "mean_own_gap_r": own_r, "mean_own_lve_mm": own_lve,
               "mean_other_lve_mm": other_lve, "mean_loudness_gap_r": loud_r,
+              "style_space": space,
               "bar_gap_r": own_r >= 0.35,
               "bar_own_below_other": own_lve < other_lve, "timing_s": timing,
               "wall_s": time.time() - t0}
@@ -175,6 +192,15 @@ def main() -> None:
               f"other {other_lve:.2f} mm (bar own < other: "
               f"**{'met' if own_lve < other_lve else 'not met'}**).", "",
               f"Loudness alone: mean r = {loud_r:.3f}.", "",
+              "Style space: the real references' S_r have mean norm "
+              f"{space['real_norm']:.2f} (training speakers' centres μ: "
+              f"{space['centre_norm']:.2f}) and lie {space['real_pairwise']:.2f} apart on "
+              f"average (centres: {space['centre_pairwise']:.2f}); their dominant primitives: "
+              f"{space['real_dominant_primitives']} (the 36 centres use "
+              f"{space['centre_dominant_primitives']} different ones). The real clips' styles "
+              "are out of the training distribution and close together, so the model "
+              "animates them nearly alike: a style extractor trained on synthetic motion "
+              "only does not yet separate real speakers.", "",
               "Wall time (API, all clips): " + ", ".join(
                   f"{k} {v:.1f} s" for k, v in timing.items() if not k.startswith("cli_")),
               "", "Wall time of each CLI command (a fresh process each, one clip, "
