@@ -9,6 +9,8 @@ swap on Test-B (each unseen speaker animated with the next unseen speaker's refe
 that adapts has own-style LVE < swapped-style LVE). Variants (config overrides):
 
 - ``full``: StyleSpeaker as shipped (seeds 0, 1, 2);
+- ``uncentred``: the same without ``style.centre_motion`` (seeds 0, 1, 2). The ablations
+  below were run in this setting (each has ``centre_motion`` off), so they compare with it;
 - ``onehot``: FaceFormer-style one-hot speaker embedding instead of the reference (unseen
   speakers: the mean training speaker) (seeds 0, 1, 2);
 - ``no_primitives``: style added to the features (z^s = z + Linear(Ŝ_g)), no primitive table;
@@ -39,17 +41,22 @@ from typing import Any
 
 import numpy as np
 
+_UNC = {"model": {"style": {"centre_motion": False}}}   # the setting the ablations ran in
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": {},
-    "onehot": {"model": {"style": {"source": "onehot"}}},
-    "no_primitives": {"model": {"style": {"infusion": "additive"}}},
-    "no_sa": {"model": {"style": {"alpha": 0.0}}},
-    "no_trend": {"loss": {"trend_orders": 1}},
-    "no_local": {"loss": {"lcon_window": None}},
-    "feedback_motion": {"model": {"decoder": {"feedback": "motion"}}},
+    "uncentred": _UNC,
+    "onehot": {"model": {"style": {"source": "onehot", "centre_motion": False}}},
+    "no_primitives": {"model": {"style": {"infusion": "additive", "centre_motion": False}}},
+    "no_sa": {"model": {"style": {"alpha": 0.0, "centre_motion": False}}},
+    "no_trend": {**_UNC, "loss": {"trend_orders": 1}},
+    "no_local": {**_UNC, "loss": {"lcon_window": None}},
+    "feedback_motion": {"model": {"decoder": {"feedback": "motion"},
+                                  "style": {"centre_motion": False}}},
 }
-SEEDS = {"full": (0, 1, 2), "onehot": (0, 1, 2)}
-LABELS = {"full": "StyleSpeaker (full)", "onehot": "one-hot speaker (FaceFormer-style)",
+SEEDS = {"full": (0, 1, 2), "uncentred": (0, 1, 2), "onehot": (0, 1, 2)}
+LABELS = {"full": "StyleSpeaker (shipped: centred style input)",
+          "uncentred": "StyleSpeaker, uncentred style input",
+          "onehot": "one-hot speaker (FaceFormer-style)",
           "no_primitives": "w/o style primitives", "no_sa": "w/o S_a enhancement",
           "no_trend": "w/o L_tre (velocity loss)", "no_local": "w/o local contrast (plain)",
           "feedback_motion": "FaceFormer feedback, teacher-forced"}

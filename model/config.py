@@ -117,6 +117,9 @@ class StyleConfig:
         infusion: ``"primitives"`` (the paper's eq. 4–5) or ``"additive"`` — the
             "w/o style primitives" ablation: z^s = z + Linear(Ŝ_g), the style fed directly
             into the features as most earlier methods do.
+        centre_motion: remove each vertex's temporal mean from the motion the speaker and
+            speaking style extractors read, so that a style depends on the dynamics and not
+            on the rest-face split of a reconstruction (docs/model.md).
         source: where S_r comes from. ``"reference"`` (the paper): the speaker style
             extractor on a reference motion. ``"onehot"``: FaceFormer's baseline — a learned
             embedding per training speaker (initialised at the one-hot codes); an unseen
@@ -132,6 +135,7 @@ class StyleConfig:
     tcn_kernel: int = 5
     alpha: float = 0.1
     infusion: str = "primitives"
+    centre_motion: bool = True
     source: str = "reference"
     num_speakers: int = 0
 

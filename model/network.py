@@ -572,7 +572,19 @@ class StyleSpeaker(nn.Module):
             raise ValueError("this model (style.source 'onehot') has no speaker style "
                              "extractor; give speaker_ids")
         lengths = _full(reference_lengths, reference_motion)
-        return self.speaker_extractor(self._motion(reference_motion), lengths)
+        return self.speaker_extractor(self._style_input(reference_motion, lengths), lengths)
+
+    def _style_input(self, motion: Tensor, lengths: Tensor) -> Tensor:
+        """Normalised (B, T, 3V) input of a motion style extractor; with
+        ``style.centre_motion`` each vertex's mean over the valid frames is removed, so the
+        style depends on the dynamics, not on how a reconstruction split the rest face
+        between template and motion."""
+        x = self._motion(motion)
+        if not self.config.style.centre_motion:
+            return x
+        mask = length_mask(lengths.to(x.device), x.shape[1])[..., None].to(x.dtype)
+        mean = (x * mask).sum(1, keepdim=True) / mask.sum(1, keepdim=True).clamp(min=1.0)
+        return (x - mean) * mask
 
     def embedded_style(self, speaker_ids: Tensor) -> Tensor:
         """One-hot baseline: S_r of training speakers (B,) long → (B, d_s); id −1 (an unseen
@@ -586,7 +598,8 @@ class StyleSpeaker(nn.Module):
 
     def speaking_style(self, motion: Tensor, lengths: Tensor | None = None) -> Tensor:
         """S_g from target motion (B, T, V, 3) → (B, d_s) (supervision of Ŝ_g)."""
-        return self.speaking_extractor(self._motion(motion), _full(lengths, motion))
+        lengths = _full(lengths, motion)
+        return self.speaking_extractor(self._style_input(motion, lengths), lengths)
 
     def encode_audio(self, audio: Tensor, num_frames: int,
                      audio_lengths: Tensor | None = None) -> Tensor:

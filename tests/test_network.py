@@ -332,6 +332,24 @@ class TestAblations:
         with pytest.raises(ValueError, match="onehot"):
             model.speaker_style(b["reference"])
 
+    def test_centred_style_ignores_a_constant_offset(self) -> None:
+        """style.centre_motion: S_r and S_g depend on the dynamics only — a constant
+        per-vertex offset (another rest-face split) changes nothing; padding neither."""
+        b = batch([12, 9], [10, 7])
+        off = 0.01 * torch.randn(1, 1, V, 3)
+        for centre, same in ((True, True), (False, False)):
+            model = ablation_model(centre_motion=centre)
+            ref, lens = b["reference"], b["reference_lengths"]
+            moved = ref + off * (torch.arange(ref.shape[1]) < lens[:, None])[..., None, None]
+            a = model.speaker_style(ref, lens)
+            assert torch.allclose(a, model.speaker_style(moved, lens), atol=1e-5) == same
+            assert torch.allclose(model.speaking_style(ref, lens),
+                                  model.speaking_style(moved, lens), atol=1e-5) == same
+        model = ablation_model(centre_motion=True)
+        one = model.speaker_style(b["reference"][1:, :7])
+        both = model.speaker_style(b["reference"], b["reference_lengths"])
+        torch.testing.assert_close(one, both[1:], atol=1e-5, rtol=0)
+
     def test_onehot_embedding_starts_at_the_one_hot_codes(self) -> None:
         model = ablation_model(source="onehot", num_speakers=3)
         torch.testing.assert_close(model.speaker_embedding.detach(), torch.eye(3, 8))
