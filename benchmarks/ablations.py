@@ -9,8 +9,6 @@ swap on Test-B (each unseen speaker animated with the next unseen speaker's refe
 that adapts has own-style LVE < swapped-style LVE). Variants (config overrides):
 
 - ``full``: StyleSpeaker as shipped (seeds 0, 1, 2);
-- ``uncentred``: the same without ``style.centre_motion`` (seeds 0, 1, 2). The ablations
-  below were run in this setting (each has ``centre_motion`` off), so they compare with it;
 - ``onehot``: FaceFormer-style one-hot speaker embedding instead of the reference (unseen
   speakers: the mean training speaker) (seeds 0, 1, 2);
 - ``no_primitives``: style added to the features (z^s = z + Linear(Ŝ_g)), no primitive table;
@@ -18,7 +16,9 @@ that adapts has own-style LVE < swapped-style LVE). Variants (config overrides):
 - ``no_trend``: velocity loss (R = 1) instead of the trend loss (R = 5);
 - ``no_local``: plain (global) contrastive loss instead of the local one (k = ∞);
 - ``feedback_motion``: the decoder reads the previous frame's motion (FaceFormer), trained
-  with teacher forcing — the design the shipped model left (docs/model.md).
+  with teacher forcing — the design the shipped model left (docs/model.md);
+- ``centred``: the style extractors read motion minus its per-vertex mean
+  (``style.centre_motion``) — a variant tried for real references, not kept.
 
 Runs are cached in RUNS_DIR (a finished run with its ``eval.json`` is not redone), trained as
 subprocesses of ``python -m stylespeaker.model.train``, ``--jobs`` at a time with one thread
@@ -41,25 +41,22 @@ from typing import Any
 
 import numpy as np
 
-_UNC = {"model": {"style": {"centre_motion": False}}}   # the setting the ablations ran in
 VARIANTS: dict[str, dict[str, Any]] = {
     "full": {},
-    "uncentred": _UNC,
-    "onehot": {"model": {"style": {"source": "onehot", "centre_motion": False}}},
-    "no_primitives": {"model": {"style": {"infusion": "additive", "centre_motion": False}}},
-    "no_sa": {"model": {"style": {"alpha": 0.0, "centre_motion": False}}},
-    "no_trend": {**_UNC, "loss": {"trend_orders": 1}},
-    "no_local": {**_UNC, "loss": {"lcon_window": None}},
-    "feedback_motion": {"model": {"decoder": {"feedback": "motion"},
-                                  "style": {"centre_motion": False}}},
+    "onehot": {"model": {"style": {"source": "onehot"}}},
+    "no_primitives": {"model": {"style": {"infusion": "additive"}}},
+    "no_sa": {"model": {"style": {"alpha": 0.0}}},
+    "no_trend": {"loss": {"trend_orders": 1}},
+    "no_local": {"loss": {"lcon_window": None}},
+    "feedback_motion": {"model": {"decoder": {"feedback": "motion"}}},
+    "centred": {"model": {"style": {"centre_motion": True}}},
 }
-SEEDS = {"full": (0, 1, 2), "uncentred": (0, 1, 2), "onehot": (0, 1, 2)}
-LABELS = {"full": "StyleSpeaker (shipped: centred style input)",
-          "uncentred": "StyleSpeaker, uncentred style input",
-          "onehot": "one-hot speaker (FaceFormer-style)",
+SEEDS = {"full": (0, 1, 2), "onehot": (0, 1, 2)}
+LABELS = {"full": "StyleSpeaker (full)", "onehot": "one-hot speaker (FaceFormer-style)",
           "no_primitives": "w/o style primitives", "no_sa": "w/o S_a enhancement",
           "no_trend": "w/o L_tre (velocity loss)", "no_local": "w/o local contrast (plain)",
-          "feedback_motion": "FaceFormer feedback, teacher-forced"}
+          "feedback_motion": "FaceFormer feedback, teacher-forced",
+          "centred": "centred style input (tried, not kept)"}
 METRICS = ("lve_mm", "fve_mm", "fdd_abs", "fdtw_mm", "ffe")
 
 

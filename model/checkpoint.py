@@ -268,10 +268,6 @@ def load_checkpoint(path: str | os.PathLike[str], *, face_model_id: str | None =
     if isinstance(dec, dict) and "feedback" not in dec:
         # written before decoder.feedback existed: those models fed back the motion
         model_dict = {**model_dict, "decoder": {**dec, "feedback": "motion"}}
-    sty = model_dict.get("style")
-    if isinstance(sty, dict) and "centre_motion" not in sty:
-        # written before style.centre_motion existed: raw (uncentred) style inputs
-        model_dict = {**model_dict, "style": {**sty, "centre_motion": False}}
     cfg = ModelConfig.from_dict(model_dict, source=str(cpath))
     fm = meta.get("face_model")
     if not isinstance(fm, dict) or not isinstance(fm.get("id"), str) \

@@ -118,8 +118,9 @@ class StyleConfig:
             "w/o style primitives" ablation: z^s = z + Linear(Ŝ_g), the style fed directly
             into the features as most earlier methods do.
         centre_motion: remove each vertex's temporal mean from the motion the speaker and
-            speaking style extractors read, so that a style depends on the dynamics and not
-            on the rest-face split of a reconstruction (docs/model.md).
+            speaking style extractors read (a style from the dynamics only). Tried to make
+            styles of real reconstructions land nearer the training styles; measured worse on
+            both the synthetic test sets and the real clips, so off (docs/model.md).
         source: where S_r comes from. ``"reference"`` (the paper): the speaker style
             extractor on a reference motion. ``"onehot"``: FaceFormer's baseline — a learned
             embedding per training speaker (initialised at the one-hot codes); an unseen
@@ -135,7 +136,7 @@ class StyleConfig:
     tcn_kernel: int = 5
     alpha: float = 0.1
     infusion: str = "primitives"
-    centre_motion: bool = True
+    centre_motion: bool = False
     source: str = "reference"
     num_speakers: int = 0
 
