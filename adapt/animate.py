@@ -16,8 +16,8 @@ Rules (``docs/adapt.md``):
   ``weights`` on S_r (:func:`~stylespeaker.adapt.style_file.mix_styles`); the template is the
   first style's. The network then forms Ŝ_g = S_r + α·S_bias (eq. 2) with the audio
   condition, α = ``alpha``.
-- Long audio: the network's autoregressive decoder attends over the whole prefix (work and
-  memory grow with T), so audio longer than ``window_s`` is generated in windows of
+- Long audio: the network's causal decoder attends over the whole prefix (work and memory
+  grow with T), so audio longer than ``window_s`` is generated in windows of
   ``window_s`` seconds overlapping by ``overlap_s``; in each overlap the two windows' motions
   are cross-faded with linear weights (summing to 1), so there is no jump at a seam. Each
   window gets its own audio condition S_a (from its own audio).

@@ -82,9 +82,9 @@ class DecoderConfig:
         dropout: dropout inside the decoder (training only).
         feedback: what the decoder reads as the input of frame t. ``"none"`` (default):
             nothing but the positional encoding, so Z = D_v(A) depends on the audio alone
-            (eq. 3) and is style-agnostic by construction; the decoder is still causal and
-            decodes frame by frame with a KV cache. ``"motion"``: FaceFormer's feedback of
-            the previous frame's motion (teacher-forced in training). With ``"motion"``
+            (eq. 3) and is style-agnostic by construction; the decoder is still causal (one
+            parallel pass, or frame by frame with a KV cache). ``"motion"``: FaceFormer's
+            feedback of the previous frame's motion (teacher-forced in training). With ``"motion"``
             teacher forcing hands the decoder the ground truth's own speaking style through
             the past frames, and training learns to ignore the style path (docs/model.md).
         max_len: size hint (frames) for the cached bias table; it grows on demand, so longer

@@ -674,8 +674,9 @@ class StyleSpeaker(nn.Module):
                  num_frames: int | None = None, frame_lengths: Tensor | None = None,
                  reference_lengths: Tensor | None = None, alpha: float | None = None,
                  use_cache: bool = True, parallel: bool | None = None) -> StyleSpeakerOutput:
-        """Autoregressive inference (no gradients): each frame's prediction is the next
-        frame's decoder input.
+        """Inference (no gradients). With ``decoder.feedback = "motion"`` it is autoregressive
+        (each frame's prediction is the next frame's decoder input); with ``"none"`` all
+        frames are decoded in one parallel causal pass unless ``parallel=False``.
 
         Args:
             audio, template, reference_motion, speaker_style, speaker_ids, audio_lengths,

@@ -87,9 +87,10 @@ class TrainConfig:
             from the data, ``mesh.motion_scale`` from the data unless ``motion_scale`` is set.
         motion_scale: data units per normalised motion unit; None = RMS of the training motion.
         val_every: validate every n epochs (1 = each epoch; the last epoch always).
-        best_metric: ``val_rec`` (teacher-forced normalised L_rec), ``val_lve_tf_mm``
-            (teacher-forced lip vertex error) or ``val_lve_mm`` (closed-loop, autoregressive
-            generation: slower).
+        best_metric: ``val_rec`` (normalised L_rec of the training-mode pass; teacher-forced
+            only with ``decoder.feedback = "motion"``), ``val_lve_tf_mm`` (its lip vertex
+            error) or ``val_lve_mm`` (``generate``; slower, and the same function as the
+            training-mode pass for the default ``feedback = "none"``).
         val_closed_loop: also report the closed-loop ``val_lve_mm`` each validation.
         save_every_steps: also save the resume state every n optimiser steps (0 = only at
             epoch ends).
@@ -404,7 +405,7 @@ def _data_fingerprint(seqs: Sequence[SequenceInfo]) -> str:
 def _validate(model: StyleSpeaker, loader: _Loader, seqs: Sequence[SequenceInfo],
               cfg: TrainConfig, device: torch.device, lips: np.ndarray | None,
               unit_factor: float) -> dict[str, float]:
-    """Teacher-forced val_rec / val_trend / val_lve_tf_mm (+ closed-loop val_lve_mm).
+    """Training-mode val_rec / val_trend / val_lve_tf_mm (+ ``generate`` val_lve_mm).
 
     Reference of each val sequence: the speaker's first train sentence (the Test-A protocol),
     cropped to ``max_reference_frames`` from its start; targets are whole sequences.
