@@ -51,17 +51,11 @@ def test_trained_not_a_placeholder(shipped, real_dir):
 
 
 def test_commands_use_it_without_checkpoint(tmp_path, real_dir):
-    """extract-style → animate → inspect with no --checkpoint: the shipped one is used."""
-    fm = load_face_model()
-    T = 90
-    c = torch.zeros(T, fm.num_shapes)
-    c[:, fm.shape_index("jawOpen")] = 0.4 * (1 + torch.sin(torch.arange(T) / 3.0)) / 2
-    ref = MeshSequence(vertices=fm(c).detach().numpy(), faces=fm.faces, fps=30.0,
-                       template=fm.template.numpy())
-    ref.save(tmp_path / "ref.npz")
+    """extract-style on a real clip → animate real speech → inspect, no --checkpoint: the
+    shipped checkpoint is used end to end."""
+    clip = real_dir / "video" / "grid_bbaf2n.mpg"
     runner = CliRunner()
-    r = runner.invoke(app, ["extract-style", str(tmp_path / "ref.npz"), "-o",
-                            str(tmp_path / "me.json"), "-q"])
+    r = runner.invoke(app, ["extract-style", str(clip), "-o", str(tmp_path / "me.json"), "-q"])
     assert r.exit_code == 0, r.output
     wav = sorted((real_dir / "speech").glob("*.wav"))[0]
     r = runner.invoke(app, ["animate", str(wav), "--style", str(tmp_path / "me.json"), "-o",
