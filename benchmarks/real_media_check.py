@@ -197,10 +197,12 @@ def main() -> None:
               f"{space['centre_norm']:.2f}) and lie {space['real_pairwise']:.2f} apart on "
               f"average (centres: {space['centre_pairwise']:.2f}); their dominant primitives: "
               f"{space['real_dominant_primitives']} (the 36 centres use "
-              f"{space['centre_dominant_primitives']} different ones). The real clips' styles "
-              "are out of the training distribution and close together, so the model "
-              "animates them nearly alike: a style extractor trained on synthetic motion "
-              "only does not yet separate real speakers.", "",
+              f"{space['centre_dominant_primitives']} different ones): the real styles are "
+              f"{space['real_pairwise'] / space['centre_pairwise']:.0%} as spread as the "
+              "training speakers'"
+              + (" and lie outside their region" if space["real_norm"]
+                 > 1.2 * space["centre_norm"] else "")
+              + ".", "",
               "Wall time (API, all clips): " + ", ".join(
                   f"{k} {v:.1f} s" for k, v in timing.items() if not k.startswith("cli_")),
               "", "Wall time of each CLI command (a fresh process each, one clip, "
