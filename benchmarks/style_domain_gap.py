@@ -143,7 +143,11 @@ def main() -> None:
         "land outside the training speakers' region (docs/benchmarks/real_media.md). "
         "Distillation shrinks the gap on held-out clips; whether that improves adaptation "
         "on the real clips is measured with `benchmarks/real_media_check.py --checkpoint "
-        "WORK/distilled` (numbers in the closing notes; not shipped).", ""]
+        "WORK/distilled --out docs/benchmarks/distilled` → "
+        "[distilled/real_media.md](distilled/real_media.md), to compare with "
+        "[real_media.md](real_media.md) (the shipped extractor). Not shipped: it moves the "
+        "real styles into the training region but does not improve own- vs other-style "
+        "LVE there.", ""]
     (out / "style_domain_gap.md").write_text("\n".join(lines))
     print("\n".join(lines))
 
