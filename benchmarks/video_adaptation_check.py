@@ -1,0 +1,140 @@
+"""End-to-end adaptation through the front end, against the TRUE motion (rendered speakers).
+
+    .venv/bin/python benchmarks/video_adaptation_check.py --work /tmp/vad [--clips 16]
+
+The real-media check (benchmarks/real_media_check.py) can only compare with the front end's
+own reconstruction. Here the speakers are rendered (``render_clip``: textured, head turns,
+varied light; seeds the corpus never uses), so the true motion is known. Per clip: the
+first half of the **video** → front end → style; the second half's **audio** → animation;
+scored against the **true** motion of the second half (lip vertex error on motion =
+vertices − own template, mm). Each clip is animated with its own style and with every other
+clip's style; the same is done with styles extracted from the clean (true) first-half
+motion — the upper bound a perfect front end would give.
+
+Writes ``docs/benchmarks/video_adaptation.md`` and ``.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stylespeaker.adapt.animate import animate
+from stylespeaker.adapt.extract import extract_style, load_model
+from stylespeaker.model import metrics as M
+from stylespeaker.model.checkpoint import default_checkpoint
+from stylespeaker.model.corpus.synthetic_video import render_clip
+from stylespeaker.reconstruction.audio import Audio
+from stylespeaker.reconstruction.face_model import load_face_model
+from stylespeaker.reconstruction.mesh_sequence import MeshSequence
+from stylespeaker.reconstruction.reconstruct import reconstruct_video
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED0 = 910000
+
+
+def clip_data(work: Path, k: int, seconds: float) -> dict[str, np.ndarray]:
+    f = work / f"clip{k}.npz"
+    if not f.exists():
+        work.mkdir(parents=True, exist_ok=True)
+        clip = render_clip(work / f"clip{k}.mp4", SEED0 + k, duration_s=seconds, force=True)
+        rec, _ = reconstruct_video(clip.video, fps=clip.fps)
+        T = min(rec.num_frames, clip.vertices.shape[0])
+        samples, sr = clip.audio
+        np.savez(f, true_v=clip.vertices[:T].astype(np.float32),
+                 true_t=clip.template.astype(np.float32),
+                 rec_v=rec.vertices[:T].astype(np.float32),
+                 rec_t=rec.template.astype(np.float32),
+                 audio=np.asarray(samples, np.float32), sr=np.int64(sr),
+                 fps=np.float64(clip.fps))
+        (work / f"clip{k}.mp4").unlink()
+    with np.load(f) as z:
+        return {k2: z[k2] for k2 in z.files}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True)
+    ap.add_argument("--clips", type=int, default=16)
+    ap.add_argument("--seconds", type=float, default=6.0)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    t0 = time.time()
+    ckpt = args.checkpoint or str(default_checkpoint())
+    lm = load_model(ckpt, "cpu")
+    lips = load_face_model().regions["lips"]
+    faces = load_face_model().faces
+    data = [clip_data(args.work, k, args.seconds) for k in range(args.clips)]
+    styles: dict[str, list] = {"front end": [], "clean": []}
+    tests = []
+    for k, d in enumerate(data):
+        T = d["true_v"].shape[0]
+        half = T // 2
+        fps = float(d["fps"])
+        for kind, v, t in (("front end", d["rec_v"], d["rec_t"]),
+                           ("clean", d["true_v"], d["true_t"])):
+            ref = MeshSequence(vertices=v[:half], faces=faces, fps=fps, template=t)
+            styles[kind].append(extract_style([ref], lm, name=f"clip{k}"))
+        sr = int(d["sr"])
+        a = int(round(half / fps * sr))
+        speech = Audio(samples=d["audio"][a:a + int(round((T - half) / fps * sr))],
+                       sample_rate=sr, source=f"clip{k}")
+        tests.append((speech, (d["true_v"][half:] - d["true_t"]) * 1000.0))
+    rows = []
+    for kind in styles:
+        own, other, ranks = [], [], []
+        for k, (speech, gt) in enumerate(tests):
+            lves = []
+            for st in styles[kind]:
+                pred = animate(speech, [st], lm, on_warning=lambda m: None)
+                n = min(pred.num_frames, gt.shape[0])
+                pm = (pred.vertices[:n] - pred.template) * 1000.0
+                lves.append(M.lve(gt[:n], pm, lips))
+            own.append(lves[k])
+            others = [x for j, x in enumerate(lves) if j != k]
+            other.append(float(np.mean(others)))
+            ranks.append(1 + sum(x < lves[k] for x in others))
+        rows.append({"styles_from": kind, "own_lve_mm": float(np.mean(own)),
+                     "other_lve_mm": float(np.mean(other)),
+                     "own_better_clips": int(sum(o < t for o, t in zip(own, other,
+                                                                         strict=True))),
+                     "median_rank": float(np.median(ranks)), "ranks": ranks})
+    result = {"date": time.strftime("%Y-%m-%d %H:%M"), "checkpoint": ckpt,
+              "clips": args.clips, "seconds": args.seconds, "rows": rows,
+              "wall_s": round(time.time() - t0, 1)}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "video_adaptation.json").write_text(json.dumps(result, indent=1))
+    lines = [
+        "# Adaptation from video, against the true motion (rendered speakers)", "",
+        f"Generated by `benchmarks/video_adaptation_check.py --clips {args.clips} --seconds "
+        f"{args.seconds:g}` on {result['date']} ({platform.machine()}, torch "
+        f"{torch.__version__}, 1 thread); {result['wall_s']} s (rendered clips cached). "
+        f"Checkpoint `{Path(ckpt).name}`.", "",
+        f"{args.clips} rendered synthetic speakers ({args.seconds:g} s each, ±30° head turns, "
+        "varied light, seeds the corpus never uses). First half of the video → style; "
+        "second half's audio → animation; LVE against the **true** second-half motion. "
+        "*own* = the clip's own style, *other* = the mean over the other clips' styles, "
+        f"*rank* = the own style's place among all {args.clips} (1 = best).", "",
+        "| styles extracted from | own-style LVE (mm) | other-style LVE (mm) | own better | "
+        "median rank |", "|---|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['styles_from']} first half | {r['own_lve_mm']:.3f} | "
+                     f"{r['other_lve_mm']:.3f} | {r['own_better_clips']}/{args.clips} | "
+                     f"{r['median_rank']:g} |")
+    lines += ["", "*front end* is the product's path (video → reconstruct → extract-style); "
+              "*clean* extracts the style from the true motion of the same first half, the "
+              "bound a perfect front end would reach.", ""]
+    (args.out / "video_adaptation.md").write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
