@@ -28,7 +28,6 @@ each. Writes ``docs/results/ablations.md`` and ``.json``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -97,10 +96,11 @@ def run_one(data: str, runs: Path, variant: str, seed: int, epochs: int) -> dict
 def evaluate_run(data: str, ckpt_dir: str) -> dict[str, Any]:
     """Test-A, Test-B and the Test-B style swap of one checkpoint (in this process)."""
     import torch
+    from style_check import SwappedStyle, test_b_swap  # benchmarks/ is on sys.path
 
     from stylespeaker.model.checkpoint import load_checkpoint
     from stylespeaker.model.datasets import open_dataset
-    from stylespeaker.model.evaluate import ModelPredictor, PredictionInput, evaluate
+    from stylespeaker.model.evaluate import ModelPredictor, evaluate
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(ckpt_dir)
@@ -110,20 +110,8 @@ def evaluate_run(data: str, ckpt_dir: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for split in ("test-a", "test-b"):
         out[split] = evaluate(base, index, split)["metrics"]
-    seqs = index.split("test-b")
-    subjects = sorted({s.subject for s in seqs})
-    first = {s: min((q for q in seqs if q.subject == s), key=lambda q: q.id) for s in subjects}
-    ref = {s: index.load(r).motion.astype(np.float32) for s, r in first.items()}
-    swap = {s: ref[subjects[(i + 1) % len(subjects)]] for i, s in enumerate(subjects)}
-
-    class Swapped:
-        name, sample_rate = "swapped", base.sample_rate
-
-        def predict(self, inp: PredictionInput) -> np.ndarray:
-            return base.predict(dataclasses.replace(inp,
-                                                    reference_motion=swap[inp.subject]))
-
-    out["test-b-swapped"] = evaluate(Swapped(), index, "test-b")["metrics"]
+    _, _, swap = test_b_swap(index)
+    out["test-b-swapped"] = evaluate(SwappedStyle(base, swap), index, "test-b")["metrics"]
     return out
 
 

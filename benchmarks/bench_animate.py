@@ -42,13 +42,14 @@ import shutil
 import sys
 import tempfile
 import time
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import soundfile as sf
 import torch
+
+from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -57,7 +58,7 @@ SHORT_S, MID_S = 3.0, 60.0
 
 
 def default_checkpoint() -> str:
-    return str(resources.files("stylespeaker.model") / "assets" / "default")
+    return str(shipped_checkpoint_dir())
 
 
 def cpu_name() -> str:

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 from stylespeaker.reconstruction.render import frame_camera, render_frames
 
@@ -108,7 +109,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("demo", type=Path)
     ap.add_argument("--data")
-    ap.add_argument("--checkpoint", default=str(ROOT / "model" / "assets" / "default"))
+    ap.add_argument("--checkpoint", default=str(shipped_checkpoint_dir()))
     args = ap.parse_args()
     print(demo_frames(args.demo))
     if (args.demo / "inspect.png").is_file():

@@ -29,6 +29,7 @@ import torch
 from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
 from stylespeaker.model import metrics as M
+from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.reconstruct import reconstruct_video
@@ -86,7 +87,7 @@ def cli_commands(clip: Path | None, checkpoint: str) -> dict[str, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--checkpoint", default=str(ROOT / "model" / "assets" / "default"))
+    ap.add_argument("--checkpoint", default=str(shipped_checkpoint_dir()))
     ap.add_argument("--out", default=str(ROOT / "docs" / "benchmarks"))
     args = ap.parse_args()
     torch.set_num_threads(1)

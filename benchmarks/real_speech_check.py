@@ -58,12 +58,13 @@ import platform
 import shlex
 import sys
 import time
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "real"
@@ -76,7 +77,7 @@ METHODS = ("model", "articulation", "energy", "template")
 
 
 def default_checkpoint() -> str:
-    return str(resources.files("stylespeaker.model") / "assets" / "default")
+    return str(shipped_checkpoint_dir())
 
 
 def phone_frames(start: float, end: float, fps: float, n: int, pad: bool = False) -> np.ndarray:

@@ -26,8 +26,21 @@ import numpy as np
 import torch
 
 from stylespeaker.model.checkpoint import load_checkpoint
-from stylespeaker.model.datasets import open_dataset
+from stylespeaker.model.datasets import DatasetIndex, SequenceInfo, open_dataset
 from stylespeaker.model.evaluate import ModelPredictor, PredictionInput, evaluate
+
+
+def test_b_swap(index: DatasetIndex) -> tuple[dict[str, SequenceInfo], dict[str, np.ndarray],
+                                               dict[str, np.ndarray]]:
+    """Test-B protocol references (each unseen speaker's first sentence by id), their
+    motions, and per speaker the reference motion of the next unseen speaker in id order
+    (the swap)."""
+    seqs = index.split("test-b")
+    subjects = sorted({s.subject for s in seqs})
+    refs = {s: min((q for q in seqs if q.subject == s), key=lambda q: q.id) for s in subjects}
+    motion = {s: index.load(r).motion.astype(np.float32) for s, r in refs.items()}
+    swap = {s: motion[subjects[(i + 1) % len(subjects)]] for i, s in enumerate(subjects)}
+    return refs, motion, swap
 
 
 class SwappedStyle:
@@ -83,10 +96,8 @@ def main() -> None:
     model = ckpt.build_model("cpu").eval()
     index = open_dataset(args.data)
     seqs = index.split("test-b")
-    subjects = sorted({s.subject for s in seqs})
-    refs = {s: min((q for q in seqs if q.subject == s), key=lambda q: q.id) for s in subjects}
-    ref_motion = {s: index.load(r).motion.astype(np.float32) for s, r in refs.items()}
-    swap = {s: ref_motion[subjects[(i + 1) % len(subjects)]] for i, s in enumerate(subjects)}
+    refs, ref_motion, swap = test_b_swap(index)
+    subjects = list(refs)
     if args.max_sentences:
         keep = set()
         for s in subjects:

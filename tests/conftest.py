@@ -45,3 +45,16 @@ def tiny_run(small_corpus, tmp_path_factory) -> Path:
     run = tmp_path_factory.mktemp("run") / "tiny"
     train(small_corpus, run, TrainConfig.from_dict(TINY_TRAIN), device="cpu")
     return run
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a module (per-frame inference on 2 shared cores is faster
+    and steadier that way), restored afterwards. Use with
+    ``pytestmark = pytest.mark.usefixtures("one_torch_thread")``."""
+    import torch
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)

@@ -28,12 +28,7 @@ from stylespeaker.reconstruction.mesh_sequence import MeshSequence, load_mesh_se
 SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

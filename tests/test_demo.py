@@ -15,7 +15,6 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 import soundfile as sf
-import torch
 from PIL import Image
 from typer.testing import CliRunner
 
@@ -33,12 +32,7 @@ EXPECTED = ("reference_video", "speech", "speech_text", "reference", "reference_
             "inspect_json", "summary")
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -29,30 +29,23 @@ default-size one):
 from __future__ import annotations
 
 import math
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from stylespeaker.adapt.animate import OVERLAP_S, WINDOW_S, animate, windows
 from stylespeaker.adapt.extract import extract_style, load_model
+from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 from stylespeaker.reconstruction.audio import Audio, load_audio
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 
 SECONDS = 600.0
 SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "speech"
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +54,7 @@ def model_and_style(request, small_corpus):
     style from speaker U01's first corpus sentence."""
     from stylespeaker.model.corpus.layout import read_templates
 
-    shipped = Path(str(resources.files("stylespeaker.model") / "assets" / "default"))
+    shipped = shipped_checkpoint_dir()
     if (shipped / "model.safetensors").is_file():
         ckpt = shipped
     else:
