@@ -40,8 +40,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from stylespeaker.model.corpus.synthetic_video import compare_reconstruction, render_clip
+from stylespeaker.model.corpus.synthetic_video import (
+    compare_reconstruction,
+    render_clip,
+    true_landmarks,
+)
 from stylespeaker.reconstruction.face_model import load_face_model
+from stylespeaker.reconstruction.fitting import fit_track
 from stylespeaker.reconstruction.landmarks import FaceLandmarker
 from stylespeaker.reconstruction.reconstruct import reconstruct_video
 
@@ -66,6 +71,13 @@ def run_clip(seed: int, folder: Path, *, seconds: float, size: tuple[int, int],
                                     face_model=fm)
     m = compare_reconstruction(clip, seq.vertices, seq.template, seq.pose, seq.valid,
                                landmarks=seq.landmarks)
+    # the fit's own floor: the same fit on the exact projection of the true mesh
+    exact = true_landmarks(clip)
+    fit = fit_track(exact, None, np.arange(clip.num_frames) / clip.fps, fm)
+    e = compare_reconstruction(clip, fit.vertices, fit.template, fit.pose)
+    m["exact_landmarks"] = {k: e[k] for k in ("lip_motion_error", "lip_motion_error_centred",
+                                              "lip_gap_r")}
+    m["exact_landmarks"]["rotation_error_deg"] = e["rotation_error_deg"]["median"]
     m.update({
         "seed": seed, "seconds": seconds, "size": list(size),
         "yaw_range_deg": [float(clip.motion.yaw_deg.min()), float(clip.motion.yaw_deg.max())],
@@ -112,11 +124,18 @@ def overall(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "landmark_lip_motion_error_image": med("landmark_lip_motion_error_image"),
         "landmark_lip_gap_r_image": med("landmark_lip_gap_r_image"),
         "lip_motion_rms_mm": med("lip_motion_rms_mm"),
+        "exact_landmarks": {k: float(np.median([r["exact_landmarks"][k] for r in rows]))
+                            for k in rows[0]["exact_landmarks"]},
         "lip_motion_rms_px": med("lip_motion_rms_px"),
         "lip_motion_axes_mm": {
             k: [float(np.median([r["lip_motion_axes_mm"][k][c] for r in rows]))
                 for c in range(3)] for k in ("true", "error", "error_centred")},
     }
+
+
+def _exact(e: dict[str, float]) -> str:
+    return (f"{100 * e['lip_motion_error']:.0f} % / {100 * e['lip_motion_error_centred']:.0f} % "
+            f"/ {e['lip_gap_r']:.3f}")
 
 
 def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict[str, Any]
@@ -171,12 +190,14 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict
         "(x, y px, motion relative to the true template's projection, centred per vertex; "
         "error / true image motion) and their image gap r; `canonical` = the landmarks "
         "mapped into the canonical frame with the **true** pose (x/y/z, centred; at ±30° "
-        "yaw MediaPipe's z guess mixes into x).",
+        "yaw MediaPipe's z guess mixes into x). `exact landmarks` = the same fit on the "
+        "exact projection of the true mesh instead of MediaPipe's (`true_landmarks()`): the "
+        "fit's own floor.",
         "",
         "| seed | light az/el ° | lip motion err | centred | gap r | rot err median / p95 ° | "
         "raw ° | offset ° | scale a | fit RMSE px | truth RMSE px | landmarks image: err / "
-        "gap r | landmarks canonical: err / gap r |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "gap r | landmarks canonical: err / gap r | exact landmarks: err / centred / gap r |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         d = np.asarray(r["light"]["direction"], float)
@@ -192,7 +213,7 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict
             f"{100 * r['landmark_lip_motion_error_image']:.0f} % / "
             f"{r['landmark_lip_gap_r_image']:.3f} | "
             f"{100 * r['landmark_lip_motion_error_centred']:.0f} % / "
-            f"{r['landmark_lip_gap_r']:.3f} |")
+            f"{r['landmark_lip_gap_r']:.3f} | {_exact(r['exact_landmarks'])} |")
     s = summary
     ax = s["lip_motion_axes_mm"]
     worst = min(rows, key=lambda r: r["lip_gap_r"])
@@ -204,13 +225,54 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], settings: dict
         f"{100 * s['landmark_lip_motion_error_image']:.0f} % / "
         f"{s['landmark_lip_gap_r_image']:.3f} | "
         f"{100 * s['landmark_lip_motion_error_centred']:.0f} % / "
-        f"{s['landmark_lip_gap_r']:.3f} |",
+        f"{s['landmark_lip_gap_r']:.3f} | {_exact(s['exact_landmarks'])} |",
         "",
         f"Bars (median over clips): lip motion error ≤ 20 %: {yes[ok['lip_motion_error']]}; "
         f"inner-lip gap r ≥ 0.95: {yes[ok['lip_gap_r']]}; rotation error ≤ 2° (median): "
         f"{yes[ok['rotation_error_deg']]}.", "",
-        "## What changed, and why the lip bars still fail", "",
-        "- **The fit (this version).** On the same rendered clips and landmarks (6 × 5 s, "
+        "## This version: mirror-averaged landmarks, and why the lip motion bar is out of "
+        "reach", "",
+        "- **Mirror averaging** (`FaceLandmarker(mirror=True)`, the front end's default; "
+        f"this run: mirror = {settings.get('mirror', True)}). MediaPipe runs on each frame "
+        "and on its horizontal mirror image; the mirror's landmarks are mapped back "
+        "(x' = W − x, left/right partners swapped) and the two are averaged. MediaPipe's lip "
+        "landmarks carry a left/right-asymmetric, pose-dependent bias (a yaw term changes "
+        "sign in the mirror image), and the average cancels part of it. On the same 6 clips, "
+        "against the previous version (one pass): landmark image error 53 % → "
+        f"{100 * s['landmark_lip_motion_error_image']:.0f} %, their image gap r 0.929 → "
+        f"{s['landmark_lip_gap_r_image']:.3f}; the fit's gap r 0.941 → {s['lip_gap_r']:.3f}, "
+        f"lip motion error 45.0 % → {100 * s['lip_motion_error']:.1f} %, rotation 1.86° → "
+        f"{s['rotation_error_deg']['median']:.2f}°. Cost: a second MediaPipe graph on a "
+        "worker thread (MediaPipe computes outside the GIL): 1.3-1.5× the landmark time on "
+        "the 2 cores (end to end in `frontend.md`).",
+        f"- **The fit's floor.** Fitted to the *exact* projection of the true mesh "
+        f"(`true_landmarks()`, last column), the same fit reaches "
+        f"{100 * s['exact_landmarks']['lip_motion_error']:.0f} % (median; "
+        f"{sum(r['exact_landmarks']['lip_motion_error'] <= 0.2 for r in rows)} of "
+        f"{len(rows)} clips ≤ 20 %), centred "
+        f"{100 * s['exact_landmarks']['lip_motion_error_centred']:.0f} %, gap r "
+        f"{s['exact_landmarks']['lip_gap_r']:.3f}, rotation "
+        f"{s['exact_landmarks']['rotation_error_deg']:.2f}°. The difference between the "
+        "centred and the bar's number is a constant per vertex: the split between the "
+        "speaker's neutral face and the expression. The rendered speakers hold constant "
+        "expression offsets (their style), and the face model's identity basis spans most of "
+        "the expression shapes' displacement (89 % of mouthPucker's, 66 % of jawOpen's), so "
+        "the landmarks of one video cannot separate a held expression from the shape of the "
+        "face; the fit takes the usual convention (every shape at its lower bound in some "
+        "frame; no rest rule or a quantile rest did no better, below).",
+        "- **A learned landmark correction** (diagnostic, not shipped: "
+        "`benchmarks/landmark_calibration.py` → `landmark_calibration.md`): a linear map from "
+        "MediaPipe's lip landmarks (and the head pose) to the true projection, learned on 60 "
+        "other rendered clips, cuts the landmark image error roughly in half, and the fit's "
+        "lip motion error falls only to about a third (numbers on that page), still above "
+        "the bar and above the floor.",
+        "- **So the lip motion bar (≤ 20 %) is blocked**: it needs landmarks much closer to "
+        "the true lip motion than MediaPipe 0.10.21 gives on these renders (about half of "
+        "the true image motion is missed) *and* a way to tell a held expression from the "
+        "face's shape that monocular landmarks do not carry. The gap r and rotation bars are "
+        "met.", "",
+        "## Earlier versions", "",
+        "- **The fit (the previous version).** On the same rendered clips and landmarks (6 × 5 s, "
         "the fit alone re-run on the stored landmarks), the previous fit gave lip motion "
         "error 62 % (centred 69 %), gap r 0.932, rotation 1.82°. Two changes: (1) the "
         "coefficients' ridge 1e-3 → 0.05 (`FitOptions.ridge`, relative to the mean diagonal "
@@ -308,6 +370,9 @@ def main(argv: list[str] | None = None) -> int:
                     "default) or random (any direction up to 60 deg off-axis)")
     ap.add_argument("--no-lips", action="store_true",
                     help="the photo's own lips and a flat mouth cap (the first version)")
+    ap.add_argument("--no-mirror", action="store_true",
+                    help="MediaPipe on the frames only (the default also runs it on the "
+                    "mirrored frames and averages)")
     ap.add_argument("--from-json", default=None,
                     help="only rewrite closed_loop.md from a closed_loop.json of a run")
     a = ap.parse_args(argv)
@@ -323,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS") or 0)
                           or min(2, os.cpu_count() or 1))
     rows = []
-    with tempfile.TemporaryDirectory() as tmp, FaceLandmarker() as lmk:
+    with tempfile.TemporaryDirectory() as tmp, FaceLandmarker(mirror=not a.no_mirror) as lmk:
         folder = Path(a.keep) if a.keep else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
         for seed in range(a.clips):
@@ -339,7 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     settings = {"date": dt.date.today().isoformat(),
                 "machine": f"{platform.machine()}, {os.cpu_count()} cores",
                 "torch": torch.__version__, "clips": a.clips, "seconds": a.seconds,
-                "size": list(size), "bars": BARS, "light": a.light, "lips": not a.no_lips}
+                "size": list(size), "bars": BARS, "light": a.light, "lips": not a.no_lips,
+                "mirror": not a.no_mirror}
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "closed_loop.json").write_text(json.dumps(

@@ -146,6 +146,9 @@ def reconstruct(
     fps: Annotated[float, typer.Option("--fps", help="Output frame rate.")] = 30.0,
     report: Annotated[Path | None, typer.Option("--report", help="Also write a JSON report "
                                                 "(detection, gaps, reprojection RMSE).")] = None,
+    mirror: Annotated[bool, typer.Option(
+        "--mirror/--no-mirror", help="Average the landmarks of each frame and of its mirror "
+        "image (default; more accurate lips, ~2x the landmark time on one core).")] = True,
     device: Device = "auto",
     quiet: Quiet = False,
     force: Force = False,
@@ -161,7 +164,7 @@ def reconstruct(
     with _progress(quiet, "reconstructing") as cb:
         seq, rep = reconstruct_to_file(
             video, output, fps=fps, report_path=report, force=force,
-            device=resolve_device(device),
+            device=resolve_device(device), mirror=mirror,
             progress=_stage_progress(cb))
     if not quiet:
         rmse = rep.get("reprojection_rmse_px", {})

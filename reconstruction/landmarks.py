@@ -34,9 +34,11 @@ Decisions (measured on scikit-image's astronaut, see ``tests/test_landmarks.py``
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -72,6 +74,43 @@ def _normalized_xyz(landmark_list: Any) -> np.ndarray:
             out[:, 0], out[:, 1], out[:, 2] = rec["x"], rec["y"], rec["z"]
             return out
     return np.array([(p.x, p.y, p.z) for p in landmark_list.landmark], dtype=np.float32)
+
+
+@functools.lru_cache(maxsize=1)
+def mirror_permutation() -> np.ndarray:
+    """(478,) int64: ``perm[i]`` is the face-mesh landmark that is landmark *i*'s left/right
+    mirror partner (an involution; the iris centres 468 and 473 swap).
+
+    Computed from the shipped face-mesh landmarks of one frontal face by
+    :func:`~.face_geometry.mirror_correspondence` (reflect, align, optimal assignment).
+    """
+    from . import face_geometry as G
+    from . import face_rig as R
+
+    lm = R.load_base()["landmarks"].astype(np.float64) * np.array([1.0, -1.0, -1.0])
+    perm, _ = G.mirror_correspondence(lm)
+    return np.asarray(perm, dtype=np.int64)
+
+
+def _unmirror(face: np.ndarray, width: int) -> np.ndarray:
+    """Landmarks found on the horizontally flipped frame → the original frame's pixels and
+    landmark order (x' = W − x: pixel j of the flip is pixel W−1−j of the frame)."""
+    out = face[mirror_permutation()].copy()
+    out[:, 0] = width - out[:, 0]
+    return out
+
+
+def _mirror_average(face: np.ndarray, mirrored: list[np.ndarray]) -> np.ndarray:
+    """The mean of ``face`` and the mirrored pass's landmarks of the same face (the one whose
+    centroid is nearest, if within a tenth of the face's size); ``face`` alone otherwise."""
+    if not mirrored:
+        return face
+    c, size = _centre_size(face)
+    d = [float(np.linalg.norm(_centre_size(m)[0] - c)) for m in mirrored]
+    k = int(np.argmin(d))
+    if d[k] > 0.1 * size:
+        return face
+    return 0.5 * (face + mirrored[k])
 
 
 @contextlib.contextmanager
@@ -127,7 +166,7 @@ class FaceLandmarker:
 
     def __init__(self, max_faces: int = 2, min_detection_confidence: float = 0.5,
                  min_tracking_confidence: float = 0.5, check_every: int = 10,
-                 quiet: bool = True) -> None:
+                 quiet: bool = True, mirror: bool = True) -> None:
         if max_faces < 2:
             raise ValueError(f"max_faces must be >= 2, got {max_faces}")
         import mediapipe as mp  # lazy: heavy import, only needed when landmarks are wanted
@@ -139,15 +178,27 @@ class FaceLandmarker:
         self.check_every = max(1, int(check_every))
         self._conf = (min_detection_confidence, min_tracking_confidence)
         self._multi: Any = None
+        self.mirror = bool(mirror)
+        # The mirrored pass: its own tracking graphs (their ROI state follows the flipped
+        # video) and one worker thread, so that it runs while the main graph does (MediaPipe
+        # computes outside the GIL).
+        self._single_m: Any = None
+        self._multi_m: Any = None
+        self._pool: ThreadPoolExecutor | None = None
         with _quiet_native_stderr(quiet):
             self._single = self._make_mesh(1)
+            if self.mirror:
+                self._single_m = self._make_mesh(1)
+                self._pool = ThreadPoolExecutor(max_workers=1,
+                                                thread_name_prefix="mirror-landmarks")
             self._counter = self._fd.FaceDetection(
                 model_selection=0, min_detection_confidence=min_detection_confidence)
             _settle(self._counter)
         self._multi_mode = False
         self._frame = 0
         # graphs whose native start-up lines (printed on their first busy frame) may still come
-        self._noisy: set[int] = {id(self._single), id(self._counter)}
+        self._noisy: set[int] = {id(g) for g in (self._single, self._single_m, self._counter)
+                                 if g is not None}
 
     def _run(self, graph: Any, frame: np.ndarray) -> Any:
         """graph.process(frame), silenced until the graph has produced one result."""
@@ -172,19 +223,26 @@ class FaceLandmarker:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _graphs(self) -> tuple[Any, ...]:
+        return (self._single, self._multi, self._single_m, self._multi_m, self._counter)
+
     def close(self) -> None:
-        """Free the MediaPipe graphs (idempotent)."""
-        for g in (self._single, self._multi, self._counter):
+        """Free the MediaPipe graphs and the mirror thread (idempotent)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        for g in self._graphs():
             if g is not None:
                 g.close()
         self._single = self._multi = self._counter = None
+        self._single_m = self._multi_m = None
 
     def reset(self) -> None:
         """Forget the tracking state (start of a new video)."""
         if self._single is None:
             raise RuntimeError("FaceLandmarker is closed")
         with _quiet_native_stderr(self.quiet):
-            for g in (self._single, self._multi, self._counter):
+            for g in self._graphs():
                 if g is not None:
                     g.reset()
                     _settle(g)
@@ -219,10 +277,29 @@ class FaceLandmarker:
                 if self._multi is None:
                     with _quiet_native_stderr(self.quiet):
                         self._multi = self._make_mesh(self.max_faces)
-                    self._noisy.add(id(self._multi))
+                        if self.mirror:
+                            self._multi_m = self._make_mesh(self.max_faces)
+                    self._noisy.update(id(g) for g in (self._multi, self._multi_m)
+                                       if g is not None)
                 self._multi_mode = True
         self._frame += 1
         mesh = self._multi if self._multi_mode else self._single
+        if self._pool is None:
+            return self._faces(mesh, frame, w, h), n_counted
+        mesh_m = self._multi_m if self._multi_mode else self._single_m
+        flipped = np.ascontiguousarray(frame[:, ::-1])
+        if id(mesh) in self._noisy or id(mesh_m) in self._noisy:
+            # silencing fd 2 is process-wide: never from two threads at once
+            faces = self._faces(mesh, frame, w, h)
+            found_m = self._faces(mesh_m, flipped, w, h)
+        else:
+            pending = self._pool.submit(self._faces, mesh_m, flipped, w, h)
+            faces = self._faces(mesh, frame, w, h)
+            found_m = pending.result()
+        mirrored = [_unmirror(f, w) for f in found_m]
+        return [_mirror_average(f, mirrored) for f in faces], n_counted
+
+    def _faces(self, mesh: Any, frame: np.ndarray, w: int, h: int) -> list[np.ndarray]:
         res = self._run(mesh, frame).multi_face_landmarks
         faces: list[np.ndarray] = []
         scale = np.array([w, h, w], np.float32)
@@ -230,7 +307,7 @@ class FaceLandmarker:
             xyz = _normalized_xyz(lm)
             if xyz.shape[0] == N_LANDMARKS:
                 faces.append(xyz * scale)
-        return faces, n_counted
+        return faces
 
 
 @dataclass
@@ -306,7 +383,7 @@ def track_landmarks(frames: Iterable[tuple[float, np.ndarray]], *,
                     source: str | os.PathLike[str] = "<frames>",
                     landmarker: FaceLandmarker | None = None, max_faces: int = 2,
                     interp_gap_s: float = 0.5, fail_gap_s: float | None = None,
-                    min_detection_rate: float = 0.5) -> LandmarkTrack:
+                    min_detection_rate: float = 0.5, mirror: bool = True) -> LandmarkTrack:
     """Follow one face through ``(time_s, frame RGB uint8 (H, W, 3))`` pairs.
 
     Args:
@@ -319,12 +396,14 @@ def track_landmarks(frames: Iterable[tuple[float, np.ndarray]], *,
         interp_gap_s: gaps up to this long (s) are ordinary interpolated gaps.
         fail_gap_s: if set, a gap longer than this (s) raises InputError instead of a warning.
         min_detection_rate: below this fraction of detected frames, raise InputError.
+        mirror: average each frame's landmarks with those of its mirror image (new
+            landmarker only; see :class:`FaceLandmarker`).
 
     Raises:
         InputError: no frame, no face, too few detected frames, or a gap over ``fail_gap_s``.
     """
     own = landmarker is None
-    lmk = FaceLandmarker(max_faces=max_faces) if own else landmarker
+    lmk = FaceLandmarker(max_faces=max_faces, mirror=mirror) if own else landmarker
     assert lmk is not None
     try:
         lmk.reset()
@@ -410,8 +489,8 @@ def track_landmarks(frames: Iterable[tuple[float, np.ndarray]], *,
 
 def detect_landmarks(path: str | os.PathLike[str], *, max_frames: int | None = None,
                      landmarker: FaceLandmarker | None = None, max_faces: int = 2,
-                     interp_gap_s: float = 0.5, fail_gap_s: float | None = None
-                     ) -> LandmarkTrack:
+                     interp_gap_s: float = 0.5, fail_gap_s: float | None = None,
+                     mirror: bool = True) -> LandmarkTrack:
     """Decode a video and follow one face through it (see :func:`track_landmarks`).
 
     Returns:
@@ -422,4 +501,4 @@ def detect_landmarks(path: str | os.PathLike[str], *, max_frames: int | None = N
     """
     with VideoReader(path, max_frames) as reader:
         return track_landmarks(reader, source=path, landmarker=landmarker, max_faces=max_faces,
-                               interp_gap_s=interp_gap_s, fail_gap_s=fail_gap_s)
+                               interp_gap_s=interp_gap_s, fail_gap_s=fail_gap_s, mirror=mirror)

@@ -90,12 +90,13 @@ class _TimedFrames:
 
 
 def _track(path: str | os.PathLike[str], landmarker: FaceLandmarker | None,
-           progress: Progress | None) -> tuple[LandmarkTrack, float, float]:
+           progress: Progress | None, mirror: bool = True
+           ) -> tuple[LandmarkTrack, float, float]:
     """Landmarks of one face through the video; returns (track, decode_s, total_s)."""
     t0 = time.perf_counter()
     with VideoReader(path) as reader:
         frames = _TimedFrames(reader, progress)
-        track = track_landmarks(frames, source=path, landmarker=landmarker)
+        track = track_landmarks(frames, source=path, landmarker=landmarker, mirror=mirror)
     return track, frames.decode_s, time.perf_counter() - t0
 
 
@@ -128,7 +129,8 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
                       device: str | torch.device = "auto", progress: Progress | None = None,
                       *, options: FitOptions | None = None,
                       landmarker: FaceLandmarker | None = None,
-                      face_model: FaceModel | None = None) -> tuple[MeshSequence, dict[str, Any]]:
+                      face_model: FaceModel | None = None,
+                      mirror: bool = True) -> tuple[MeshSequence, dict[str, Any]]:
     """Turn a video of one speaker into a MeshSequence in the canonical head frame.
 
     Args:
@@ -141,6 +143,9 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
         landmarker: an open :class:`~.landmarks.FaceLandmarker` to reuse across videos (it is
             reset, not closed); default: a new one for this call.
         face_model: default :func:`~.face_model.load_face_model`.
+        mirror: average MediaPipe's landmarks of each frame and of its mirror image (see
+            :class:`~.landmarks.FaceLandmarker`; ~2x the landmark time on one core). Used when
+            no ``landmarker`` is given (a given one keeps its own setting).
 
     Returns:
         seq: MeshSequence at ``fps``: vertices (T, V, 3) metres = template + rig
@@ -164,7 +169,7 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
     dev = _resolve_device(device)
     opt = options or FitOptions()
     t_start = time.perf_counter()
-    track, decode_s, track_s = _track(path, landmarker, progress)
+    track, decode_s, track_s = _track(path, landmarker, progress, mirror)
     T = int(track.landmarks.shape[0])
     if T < 2:
         raise InputError(path, SINGLE_FRAME)
@@ -214,6 +219,7 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
         "detection_rate": float(track.detection_rate),
         "gaps": [[float(a), float(b)] for a, b in track.gaps],
         "n_faces": int(track.n_faces_max),
+        "mirror_landmarks": bool(landmarker.mirror if landmarker is not None else mirror),
         "warnings": warnings,
         "scale_px_per_m": fit.scale,
         "scale_spread": spread,
@@ -260,7 +266,8 @@ def reconstruct_to_file(video: str | os.PathLike[str], out: str | os.PathLike[st
                         fps: float = 30.0, report_path: str | os.PathLike[str] | None = None,
                         force: bool = False, device: str | torch.device = "auto",
                         progress: Progress | None = None,
-                        options: FitOptions | None = None) -> tuple[MeshSequence, dict[str, Any]]:
+                        options: FitOptions | None = None,
+                        mirror: bool = True) -> tuple[MeshSequence, dict[str, Any]]:
     """:func:`reconstruct_video` then save the ``.npz`` (and the JSON report), atomically.
 
     Outputs are checked before any work (existing without ``force``, unwritable folder), and
@@ -271,7 +278,7 @@ def reconstruct_to_file(video: str | os.PathLike[str], out: str | os.PathLike[st
     if report_path is not None:
         check_output(report_path, force)
     seq, report = reconstruct_video(video, fps=fps, device=device, progress=progress,
-                                    options=options)
+                                    options=options, mirror=mirror)
     seq.save(out, force=force)
     if report_path is not None:
         write_report(report, report_path, force=force)

@@ -168,7 +168,12 @@ def test_reconstruct_real_clip(real_dir, tmp_path):
     seq = MeshSequence.load(out)
     assert seq.fps == 25 and seq.num_frames >= 74 and seq.pose is not None
     report = __import__("json").loads(rep.read_text())
-    assert report["detection_rate"] == 1.0
+    assert report["detection_rate"] == 1.0 and report["mirror_landmarks"] is True
+    r = runner.invoke(app, ["reconstruct", str(clip), "-o", str(tmp_path / "n.npz"), "--report",
+                            str(tmp_path / "n.json"), "--no-mirror", "-q"])
+    assert r.exit_code == 0, r.output
+    assert __import__("json").loads((tmp_path / "n.json").read_text())["mirror_landmarks"] \
+        is False
 
 
 def test_reconstruct_errors(tmp_path):

@@ -1,11 +1,11 @@
 """Closed loop through MediaPipe: a seeded synthetic clip → reconstruct_video → the truth.
 
 The issue-3 bars (lip motion error ≤ 20 %, inner-lip gap r ≥ 0.95, rotation error ≤ 2°) are
-asserted in ``test_closed_loop_bars`` — currently an expected failure: on the benchmark
-(docs/benchmarks/closed_loop.md; talking-head lights, painted lips and teeth) the rotation bar
-is met, the gap r is 0.93 and the lip motion error 62 %: MediaPipe's lip landmarks miss the
-true projected lip motion by ~50 % (34-38 % even on a static frontal head) and the lips' depth
-motion is only inferred through the rig.
+asserted in ``test_closed_loop_bars`` — an expected failure for the lip motion error: on the
+benchmark (docs/benchmarks/closed_loop.md; mirror-averaged landmarks) the rotation (1.89°) and
+gap r (0.958) bars are met and the lip motion error is 46 %. MediaPipe's lip landmarks miss
+about half of the true projected lip motion, and even the exact projection of the true mesh
+leaves the fit at 23 % (the neutral-face / expression split; ``test_exact_landmarks_floor``).
 ``test_closed_loop_runs`` pins what does hold, so regressions still show.
 """
 
@@ -23,6 +23,7 @@ from stylespeaker.model.corpus.synthetic_video import (
     paint_lips,
     render_clip,
     talking_light,
+    true_landmarks,
 )
 from stylespeaker.reconstruction.reconstruct import reconstruct_video
 
@@ -112,9 +113,27 @@ def test_closed_loop_runs(result: dict[str, Any]) -> None:
     assert 0.8 < m["scale_ratio"] < 1.2
 
 
-@pytest.mark.xfail(reason="lip bars: MediaPipe's lip landmarks miss ~50 % of the rendered "
-                   "mesh's projected lip motion and the lip depth is only inferred (benchmark: "
-                   "45 % error, gap r 0.941; see docs/benchmarks/closed_loop.md)", strict=False)
+def test_exact_landmarks_floor(result: dict[str, Any]) -> None:
+    """The fit on the exact projection of the true mesh: pose and lip motion nearly exact up
+    to the constant neutral-face / expression split (centred error small)."""
+    from stylespeaker.reconstruction.fitting import fit_track
+
+    clip = result["clip"]
+    exact = true_landmarks(clip)
+    assert exact.shape == (clip.num_frames, 478, 3)
+    fit = fit_track(exact, None, np.arange(clip.num_frames) / clip.fps)
+    e = compare_reconstruction(clip, fit.vertices, fit.template, fit.pose)
+    assert e["rotation_error_deg"]["median"] < 0.8
+    assert e["lip_gap_r"] > 0.98
+    assert e["lip_motion_error_centred"] < 0.15
+    assert e["lip_motion_error"] < 0.4
+    assert np.median(fit.rmse_px) < 0.25  # the rig reproduces its own projection
+
+
+@pytest.mark.xfail(reason="lip motion bar: MediaPipe's lip landmarks miss ~half of the "
+                   "rendered mesh's projected lip motion, and the neutral-face / expression "
+                   "split costs 23 % even with exact landmarks (benchmark: 46 % error; see "
+                   "docs/benchmarks/closed_loop.md)", strict=False)
 def test_closed_loop_bars(result: dict[str, Any]) -> None:
     """The issue-3 closed-loop bars."""
     m = result["m"]

@@ -229,3 +229,43 @@ def test_no_native_log_lines_on_stderr(tmp_path: Path, capfd: pytest.CaptureFixt
         with pytest.raises(InputError):
             detect_landmarks(path, landmarker=landmarker)
     assert capfd.readouterr().err == ""
+
+
+def test_mirror_permutation() -> None:
+    from stylespeaker.reconstruction.face_model import build_face_model_arrays
+    from stylespeaker.reconstruction.landmarks import mirror_permutation
+
+    perm = mirror_permutation()
+    assert perm.shape == (N_LANDMARKS,)
+    np.testing.assert_array_equal(perm[perm], np.arange(N_LANDMARKS))  # an involution
+    np.testing.assert_array_equal(perm[:468], build_face_model_arrays().mirror)
+    assert perm[468] == 473 and perm[473] == 468  # the iris centres swap
+    for mid in (1, 13, 14, 152):  # nose tip, inner lip centres, chin: on the midline
+        assert perm[mid] == mid
+
+
+def test_mirror_pass_is_exactly_symmetric() -> None:
+    # with mirror averaging, the landmarks of the flipped frame are the flipped landmarks of
+    # the frame: both runs average the same two MediaPipe results (x' = W - x, partners
+    # swapped); a wrong flip convention or partner map breaks this
+    from stylespeaker.reconstruction.landmarks import _unmirror
+
+    f = canvas(260, 240, (face(200), 40, 20))
+    g = np.ascontiguousarray(f[:, ::-1])
+    with FaceLandmarker(mirror=True) as landmarker:
+        a = track_landmarks([(i * 0.04, f) for i in range(3)], landmarker=landmarker)
+        b = track_landmarks([(i * 0.04, g) for i in range(3)], landmarker=landmarker)
+    back = np.stack([_unmirror(x, 260) for x in b.landmarks])
+    np.testing.assert_allclose(back, a.landmarks, atol=0.02)
+
+
+def test_mirror_average_close_to_single_pass(real_dir: Path) -> None:
+    path = real_dir / "video" / "grid_brbk7n.mpg"
+    with FaceLandmarker(mirror=False) as one, FaceLandmarker(mirror=True) as both:
+        assert not one.mirror and both.mirror
+        a = detect_landmarks(path, landmarker=one, max_frames=20)
+        b = detect_landmarks(path, landmarker=both, max_frames=20)
+    _plausible(b)
+    d = np.linalg.norm(a.landmarks[..., :2] - b.landmarks[..., :2], axis=-1)
+    # the two passes differ by MediaPipe's left/right asymmetry: ~0.6 px on this clip
+    assert 0.05 < np.median(d) < 2.0

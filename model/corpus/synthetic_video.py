@@ -604,6 +604,28 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
 
 
 
+def true_landmarks(clip: SyntheticClip, noise_px: float = 0.0,
+                   rng: np.random.Generator | int | None = None) -> np.ndarray:
+    """The landmarks a perfect landmarker would return on ``clip``: (T, 478, 3) float32.
+
+    The true mesh (V vertices = face-mesh points 0…V−1) through the true pose: x, y image
+    pixels, z = the camera depth in the same pixel scale (smaller = nearer, like MediaPipe's);
+    the 10 iris points are each eye region's centre. ``noise_px``: Gaussian noise (σ, px)
+    added to x, y. The front end fitted to these is the fit's own floor in the closed loop.
+    """
+    from ...reconstruction.face_model import build_face_model_arrays
+
+    P = clip.pose.astype(np.float64)
+    q = clip.vertices.astype(np.float64) @ np.swapaxes(P[:, :3, :3], -1, -2) + P[:, None, :3, 3]
+    reg = build_face_model_arrays().regions
+    eyes = [q[:, reg[k]].mean(1, keepdims=True) for k in ("eye_right", "eye_left")]
+    out = np.concatenate([q] + [np.repeat(e, 5, 1) for e in eyes], 1)
+    if noise_px > 0:
+        g = np.random.default_rng(rng)
+        out[..., :2] += g.normal(0.0, noise_px, out[..., :2].shape)
+    return out.astype(np.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # comparison with a reconstruction
 # --------------------------------------------------------------------------------------------
