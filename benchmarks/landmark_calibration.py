@@ -125,7 +125,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ridge", type=float, default=1e-3)
     ap.add_argument("--cache", default=None, help="keep the per-clip .npz files here")
     ap.add_argument("--out", default=str(ROOT / "docs" / "benchmarks"))
+    ap.add_argument("--from-json", default=None,
+                    help="only rewrite landmark_calibration.md from a run's .json")
     a = ap.parse_args(argv)
+    if a.from_json:
+        data = json.loads(Path(a.from_json).read_text(encoding="utf-8"))
+        (Path(a.out) / "landmark_calibration.md").write_text(
+            markdown(data["clips"], data["median"], data["settings"]), encoding="utf-8")
+        return 0
     import torch
 
     from stylespeaker.model.corpus.synthetic_video import true_landmarks
@@ -200,7 +207,7 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], s: dict[str, A
                f"{100 * x['lip_motion_error_centred']:.0f} % / {x['lip_gap_r']:.3f}")
         if lm:
             out = f"{100 * x['landmark_lip_motion_error_image']:.0f} % | " + out
-        return out
+        return out  # two table columns when lm
 
     lines = [
         "# Diagnostic: a learned correction of MediaPipe's lip landmarks", "",
@@ -216,9 +223,9 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], s: dict[str, A
         "Columns: landmark image error (MediaPipe's lip motion against the true projection's, "
         "in the image, centred) | the fit's lip motion error (the bar's number, ≤ 20 %) / "
         "centred / inner-lip gap r (≥ 0.95).", "",
-        "| seed | MediaPipe: landmarks \\| fit | corrected: landmarks \\| fit | exact "
-        "landmarks: fit |",
-        "|---|---|---|---|",
+        "| seed | MediaPipe: landmarks | MediaPipe: fit | corrected: landmarks | corrected: "
+        "fit | exact landmarks: fit |",
+        "|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(f"| {r['seed']} | {cell(r['mediapipe'])} | {cell(r['corrected'])} | "
@@ -237,7 +244,8 @@ def markdown(rows: list[dict[str, Any]], summary: dict[str, Any], s: dict[str, A
         "%). That floor is the split between the speaker's neutral face and the expression: "
         "the rendered speakers hold constant expression offsets, and the face model's identity "
         "basis spans most of the expression shapes' displacement (e.g. 89 % of mouthPucker's "
-        "and 66 % of jawOpen's), so no fit can tell a held expression from the face's shape.",
+        "and 66 % of jawOpen's), so the landmarks of one video cannot separate a held "
+        "expression from the face's shape.",
         "",
     ]
     return "\n".join(lines) + "\n"
