@@ -43,7 +43,8 @@ from ...reconstruction.render import Light, OrthographicCamera, random_light, re
 
 __all__ = [
     "HeadMotion", "HoleCaps", "SyntheticClip", "head_motion", "hole_caps", "paint_lips",
-    "render_clip", "compare_reconstruction", "rotation_xyz", "speech_curves", "talking_light",
+    "render_clip", "render_motion", "compare_reconstruction", "true_landmarks", "rotation_xyz",
+    "speech_curves", "talking_light",
 ]
 
 #: RGB (0..1) of the mouth interior cap.
@@ -517,6 +518,84 @@ def _image_pose(motion: HeadMotion, camera: OrthographicCamera,
     return P, k
 
 
+def _render_scene(out_path: str | os.PathLike[str], verts: np.ndarray,
+                  rng: np.random.Generator, *, fps: float, size: tuple[int, int],
+                  max_yaw_deg: float, max_pitch_deg: float, max_roll_deg: float,
+                  translation_m: float, scale_change: float, light: str | Light,
+                  light_spread: float, face_height: float, fm: FaceModel, force: bool,
+                  supersample: int, lips: dict[str, Any] | None, mouth: str,
+                  audio: tuple[np.ndarray, int] | None
+                  ) -> tuple[Path, HeadMotion, Light, tuple[float, float, float], np.ndarray,
+                             float]:
+    """Render face-model vertices (T, V, 3) canonical metres with a head motion, a light and a
+    background drawn from ``rng`` (in that order); returns (video, motion, light, background,
+    pose (T, 4, 4) canonical metres → pixels, k px/m)."""
+    T = verts.shape[0]
+    motion = head_motion(T, fps, rng, max_yaw_deg=max_yaw_deg, max_pitch_deg=max_pitch_deg,
+                         max_roll_deg=max_roll_deg, translation_m=translation_m,
+                         scale_change=scale_change)
+    if isinstance(light, Light):
+        light_used = light
+    elif light == "talking":
+        light_used = talking_light(rng)
+    elif light == "random":
+        light_used = random_light(rng, spread=light_spread)
+    else:
+        raise ValueError(f"light must be 'talking', 'random' or a Light, got {light!r}")
+    grey = float(rng.uniform(0.25, 0.55))
+    tint = rng.uniform(-0.05, 0.05, 3)
+    background = (float(np.clip(grey + tint[0], 0, 1)), float(np.clip(grey + tint[1], 0, 1)),
+                  float(np.clip(grey + tint[2], 0, 1)))
+    lip_opts = dict(lips or {})
+    texture = astronaut_texture()
+    if not lip_opts.pop("off", False):
+        texture = paint_lips(fm, texture, **lip_opts)
+    caps = hole_caps(fm, texture, mouth=mouth)
+    tm = fm.arrays.template
+    y_lo, y_hi = float(tm[:, 1].min()), float(tm[:, 1].max())
+    camera = OrthographicCamera(center=(0.0, (y_lo + y_hi) / 2.0, 0.0),
+                                half_height=(y_hi - y_lo) / face_height / 2.0)
+    video = render_sequence(caps.extend(verts), caps.faces, fps, out_path, audio=audio,
+                            uv=caps.uv, texture=caps.texture, camera=camera, light=light_used,
+                            poses=motion.render_poses(), size=size, force=force,
+                            background=background, supersample=supersample)
+    pose, k = _image_pose(motion, camera, size)
+    return Path(video), motion, light_used, background, pose, k
+
+
+def render_motion(out_path: str | os.PathLike[str], vertices: np.ndarray, seed: int, *,
+                  fps: float = 30.0, size: tuple[int, int] = (360, 288),
+                  max_yaw_deg: float = 30.0, fm: FaceModel | None = None,
+                  force: bool = False, audio: tuple[np.ndarray, int] | None = None,
+                  **scene: Any) -> tuple[Path, np.ndarray]:
+    """Render a given face-model motion as a talking-face video (the scene of
+    :func:`render_clip`: head motion, talking-head light, painted lips, capped holes).
+
+    Args:
+        vertices: (T, V, 3) canonical metres (a speaker's template + expression), at ``fps``.
+        seed: draws the head motion, the light and the background.
+        scene: other keyword arguments of :func:`render_clip`'s scene (``max_pitch_deg``,
+            ``max_roll_deg``, ``translation_m``, ``scale_change``, ``light``,
+            ``light_spread``, ``face_height``, ``supersample``, ``lips``, ``mouth``).
+
+    Returns:
+        the video path and the true pose (T, 4, 4) canonical metres → image pixels.
+    """
+    fm = fm if fm is not None else load_face_model()
+    opts: dict[str, Any] = {"max_pitch_deg": 10.0, "max_roll_deg": 6.0, "translation_m": 0.01,
+                            "scale_change": 0.05, "light": "talking", "light_spread": 1.0,
+                            "face_height": 0.55, "supersample": 2, "lips": None,
+                            "mouth": "photo"}
+    unknown = set(scene) - set(opts)
+    if unknown:
+        raise TypeError(f"unknown scene options: {sorted(unknown)}")
+    opts.update(scene)
+    video, _, _, _, pose, _ = _render_scene(
+        out_path, np.asarray(vertices, np.float32), np.random.default_rng(seed), fps=fps,
+        size=size, max_yaw_deg=max_yaw_deg, fm=fm, force=force, audio=audio, **opts)
+    return video, pose
+
+
 def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: float = 5.0,
                 fps: float = 30.0, size: tuple[int, int] = (360, 288),
                 max_yaw_deg: float = 30.0, max_pitch_deg: float = 10.0,
@@ -552,43 +631,19 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
     rng = np.random.default_rng(seed)
     coeffs, identity, style, utt, spoken = speech_curves(rng, duration_s, fps, fm, text=text,
                                                          seed=seed)
-    T = coeffs.shape[0]
-    motion = head_motion(T, fps, rng, max_yaw_deg=max_yaw_deg, max_pitch_deg=max_pitch_deg,
-                         max_roll_deg=max_roll_deg, translation_m=translation_m,
-                         scale_change=scale_change)
-    if isinstance(light, Light):
-        light_used = light
-    elif light == "talking":
-        light_used = talking_light(rng)
-    elif light == "random":
-        light_used = random_light(rng, spread=light_spread)
-    else:
-        raise ValueError(f"light must be 'talking', 'random' or a Light, got {light!r}")
-    grey = float(rng.uniform(0.25, 0.55))
-    tint = rng.uniform(-0.05, 0.05, 3)
-    background = tuple(float(np.clip(grey + x, 0, 1)) for x in tint)
     with torch.no_grad():
         ident = torch.as_tensor(identity, dtype=fm.template.dtype)
         template = fm.neutral(ident).cpu().numpy()
         verts = fm(torch.from_numpy(coeffs).to(fm.template.dtype), identity=ident).cpu().numpy()
-    lip_opts = dict(lips or {})
-    texture = astronaut_texture()
-    if not lip_opts.pop("off", False):
-        texture = paint_lips(fm, texture, **lip_opts)
-    caps = hole_caps(fm, texture, mouth=mouth)
-    tm = fm.arrays.template
-    y_lo, y_hi = float(tm[:, 1].min()), float(tm[:, 1].max())
-    camera = OrthographicCamera(center=(0.0, (y_lo + y_hi) / 2.0, 0.0),
-                                half_height=(y_hi - y_lo) / face_height / 2.0)
     audio = utt.audio[: int(round(duration_s * utt.sample_rate))]
     if len(audio) < int(round(duration_s * utt.sample_rate)):
         audio = np.pad(audio, (0, int(round(duration_s * utt.sample_rate)) - len(audio)))
-    video = render_sequence(caps.extend(verts), caps.faces, fps, out_path,
-                            audio=(audio.astype(np.float32), utt.sample_rate), uv=caps.uv,
-                            texture=caps.texture, camera=camera, light=light_used,
-                            poses=motion.render_poses(), size=size, force=force,
-                            background=background, supersample=supersample)
-    pose, k = _image_pose(motion, camera, size)
+    video, motion, light_used, background, pose, k = _render_scene(
+        out_path, verts, rng, fps=fps, size=size, max_yaw_deg=max_yaw_deg,
+        max_pitch_deg=max_pitch_deg, max_roll_deg=max_roll_deg, translation_m=translation_m,
+        scale_change=scale_change, light=light, light_spread=light_spread,
+        face_height=face_height, fm=fm, force=force, supersample=supersample, lips=lips,
+        mouth=mouth, audio=(audio.astype(np.float32), utt.sample_rate))
     meta = {"seed": seed, "duration_s": duration_s, "max_yaw_deg": max_yaw_deg,
             "max_pitch_deg": max_pitch_deg, "max_roll_deg": max_roll_deg,
             "translation_m": translation_m, "scale_change": scale_change,
