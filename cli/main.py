@@ -628,6 +628,34 @@ def corpus_from_videos_cmd(
         typer.echo(f"wrote {out}")
 
 
+@corpus_app.command("views", epilog="Example:\n\n  stylespeaker corpus views data/synth "
+                    "--per-speaker 10 --workers 2\n\n  then train with "
+                    '{"reference_views": "reference_views"} in the config')
+@cli_errors
+def corpus_views_cmd(
+    data_dir: Annotated[Path, typer.Argument(help="A corpus in the face model's topology "
+                                             "(e.g. from `corpus synth`).")],
+    per_speaker: Annotated[int, typer.Option("--per-speaker", help="Training sequences per "
+                                             "speaker to view (0 = all).")] = 10,
+    workers: Annotated[int, typer.Option("--workers", help="Processes.")] = 1,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the rendered scenes.")] = 0,
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Front-end views: render training sequences as talking-face videos and reconstruct
+    them, into DATA_DIR/reference_views/ (style references that look like the front end's
+    output, for TrainConfig.reference_views)."""
+    from stylespeaker.model.corpus.views import build_reference_views
+
+    if per_speaker < 0 or workers < 1:
+        raise InputError("--per-speaker/--workers", "must be >= 0 / >= 1")
+    with _progress(quiet, "rendering and reconstructing") as cb:
+        out = build_reference_views(data_dir, per_speaker=per_speaker, workers=workers,
+                                    seed=seed, force=force, progress=_stage_progress(cb))
+    if not quiet:
+        typer.echo(f"wrote {out}")
+
+
 def main() -> None:
     """Console-script entry point."""
     app()

@@ -96,6 +96,12 @@ class TrainConfig:
             epoch ends).
         log_every_steps: a ``step`` record in the log every n steps.
         num_threads: ``torch.set_num_threads`` for the run (None = leave as is).
+        reference_views: a folder of front-end views of training sequences
+            (:mod:`~stylespeaker.model.corpus.views`; relative paths are inside the data
+            folder, e.g. ``"reference_views"``); None = clean references only.
+        reference_view_prob: with views, the probability that a training item's style
+            reference is a view (another sentence of the same speaker seen through the front
+            end) instead of clean motion. Validation always uses clean references.
     """
 
     epochs: int = 50
@@ -116,6 +122,8 @@ class TrainConfig:
     save_every_steps: int = 100
     log_every_steps: int = 10
     num_threads: int | None = None
+    reference_views: str | None = None
+    reference_view_prob: float = 0.5
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready nested dict (round-trips through :meth:`from_dict`)."""
@@ -158,6 +166,7 @@ class TrainConfig:
             (self.save_every_steps >= 0 and self.log_every_steps >= 1,
              "save_every_steps >= 0 and log_every_steps >= 1"),
             (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
+            (0.0 <= self.reference_view_prob <= 1.0, "reference_view_prob must be in [0, 1]"),
         ]
         for ok, problem in checks:
             if not ok:
@@ -276,6 +285,28 @@ class _Loader:
         self.by_speaker: dict[str, list[SequenceInfo]] = {}
         for s in train:
             self.by_speaker.setdefault(s.subject, []).append(s)
+        self.views: dict[str, Path] = {}
+        self.view_prob = 0.0
+        self.views_by_speaker: dict[str, list[SequenceInfo]] = {}
+
+    def set_views(self, views: dict[str, Path], prob: float) -> None:
+        """Use front-end views (sequence id → .npy) of training sequences as references."""
+        train = {s.id: s for seqs in self.by_speaker.values() for s in seqs}
+        self.views = {k: v for k, v in views.items() if k in train}
+        self.view_prob = float(prob)
+        self.views_by_speaker = {}
+        for k in sorted(self.views):
+            self.views_by_speaker.setdefault(train[k].subject, []).append(train[k])
+
+    def view_for(self, info: SequenceInfo, rng: np.random.Generator) -> SequenceInfo | None:
+        """A viewed sentence of the same speaker to use as the reference, drawn with
+        probability ``view_prob``; None (and no random draw) without views."""
+        if not self.views or self.view_prob <= 0.0:
+            return None
+        if rng.random() >= self.view_prob:
+            return None
+        pool = [s for s in self.views_by_speaker.get(info.subject, []) if s.id != info.id]
+        return pool[int(rng.integers(len(pool)))] if pool else None
 
     def motion(self, info: SequenceInfo) -> tuple[np.ndarray, np.ndarray]:
         smp = self.index.load(info, self.sr)
@@ -291,9 +322,15 @@ class _Loader:
         return pool[int(rng.integers(len(pool)))] if rng is not None else pool[0]
 
     def item(self, info: SequenceInfo, ref: SequenceInfo, max_frames: int | None,
-             max_ref: int | None, rng: np.random.Generator | None) -> _Item:
+             max_ref: int | None, rng: np.random.Generator | None,
+             view: bool = False) -> _Item:
         motion, audio = self.motion(info)
-        rmotion = motion if ref.id == info.id else self.motion(ref)[0]
+        if view:
+            from .corpus.views import load_view
+
+            rmotion = load_view(self.views[ref.id], motion.shape[1])
+        else:
+            rmotion = motion if ref.id == info.id else self.motion(ref)[0]
         t0 = 0
         if max_frames is not None and motion.shape[0] > max_frames:
             t0 = int(rng.integers(motion.shape[0] - max_frames + 1)) if rng is not None else 0
@@ -605,6 +642,14 @@ def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[st
             broadcast_buffers=False, find_unused_parameters=cfg.loss.detach_target_style)
 
     loader = _Loader(index, float(index.fps), index.sample_rate)
+    if cfg.reference_views:
+        from .corpus.views import load_view_index
+
+        vdir = Path(cfg.reference_views)
+        loader.set_views(load_view_index(vdir if vdir.is_absolute() else data_dir / vdir),
+                         cfg.reference_view_prob)
+        if not loader.views:
+            raise InputError(vdir, "no view of a training sequence")
     sampler = torch.utils.data.DistributedSampler(
         range(len(train_seqs)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
         seed=cfg.seed, drop_last=False)
@@ -653,6 +698,7 @@ def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[st
                 "global_step": global_step, **common})
     else:
         record({"event": "start", "data": str(data_dir), "train_sequences": len(train_seqs),
+                "reference_views": len(loader.views),
                 "val_sequences": len(val_seqs), "speakers": speakers,
                 "motion_scale": mcfg.mesh.motion_scale, "units": units,
                 "lve_region": lip_region, "parameters": sum(p.numel() for p in
@@ -682,8 +728,10 @@ def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[st
             for j in batches[bi]:
                 s = train_seqs[j]
                 rng = _rng(cfg.seed, epoch, j)
-                items.append(loader.item(s, loader.reference_for(s, rng), cfg.max_frames,
-                                         max_ref, rng))
+                view = loader.view_for(s, rng)
+                ref = view if view is not None else loader.reference_for(s, rng)
+                items.append(loader.item(s, ref, cfg.max_frames, max_ref, rng,
+                                         view=view is not None))
             b = _collate(items, dev)
             torch.manual_seed(_torch_seed(cfg.seed, epoch, bi, dd.rank, 7))   # dropout
             total, terms, s_r = net(b)
