@@ -75,7 +75,7 @@ def _one_view(args: tuple[str, np.ndarray, float, int, tuple[int, int], str, int
     return int(motion.shape[0])
 
 
-def build_reference_views(data_dir: str | os.PathLike[str], *, per_speaker: int = 12,
+def build_reference_views(data_dir: str | os.PathLike[str], *, per_speaker: int = 10,
                           split: str = "train", seed: int = 0, workers: int = 1,
                           size: tuple[int, int] = (360, 288), supersample: int = 1,
                           force: bool = False, progress: Progress | None = None) -> Path:
