@@ -140,3 +140,21 @@ def test_closed_loop_bars(result: dict[str, Any]) -> None:
     assert m["lip_motion_error"] <= 0.20
     assert m["lip_gap_r"] >= 0.95
     assert m["rotation_error_deg"]["median"] <= 2.0
+
+
+def test_render_motion(tmp_path: Path) -> None:
+    """A given motion rendered in the benchmark's scene: seeded, with the true pose."""
+    from stylespeaker.model.corpus.synthetic_video import render_motion
+    from stylespeaker.reconstruction.face_model import load_face_model
+    from stylespeaker.reconstruction.video import VideoReader
+
+    fm = load_face_model()
+    verts = np.repeat(fm.arrays.template[None], 4, 0)
+    verts[2:, 14, 1] -= 0.004  # the lower lip drops in the last two frames
+    video, pose = render_motion(tmp_path / "m.mp4", verts, 5, size=(120, 96), supersample=1)
+    frames = [f for _, f in VideoReader(video)]
+    assert len(frames) == 4 and frames[0].shape == (96, 120, 3) and pose.shape == (4, 4, 4)
+    _, pose2 = render_motion(tmp_path / "m2.mp4", verts, 5, size=(120, 96), supersample=1)
+    np.testing.assert_array_equal(pose, pose2)
+    with pytest.raises(TypeError, match="unknown scene options"):
+        render_motion(tmp_path / "m3.mp4", verts, 5, colour="red")
