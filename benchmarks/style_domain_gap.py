@@ -60,6 +60,7 @@ def main() -> None:
     ap.add_argument("--clips", type=int, default=40)
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -120,7 +121,8 @@ def main() -> None:
               "gap_val_after": after_val, "clean_drift_val_after": drift_val,
               "centre_spacing_sq": spacing, "nearest_centre_sq": nearest,
               "wall_s": round(time.time() - t0, 1)}
-    out = ROOT / "docs" / "benchmarks"
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
     (out / "style_domain_gap.json").write_text(json.dumps(result, indent=1))
     lines = [
         "# The front end's domain gap in style space", "",
