@@ -1,7 +1,8 @@
 """Per-frame face landmarks with MediaPipe face mesh (0.10.21, 478 points with iris).
 
 The mesh runs in tracking mode (``static_image_mode=False``): the face detector runs only when
-tracking is lost, so a frame costs ~3.6 ms at 360x288 here (one face). One face track is
+tracking is lost, so a frame costs ~3.6 ms at 360x288 here (one face); with the default mirror
+averaging (:class:`FaceLandmarker` ``mirror``) ~5.5-6.3 ms on the 2 cores. One face track is
 followed per video:
 
 - the largest face at the start (landmark bounding-box area), then, frame by frame, the face
@@ -159,6 +160,12 @@ class FaceLandmarker:
         min_detection_confidence, min_tracking_confidence: MediaPipe's thresholds.
         check_every: run the face counter every this many frames (and on the first).
         quiet: hide MediaPipe's native start-up log lines on stderr.
+        mirror: also run the mesh on the horizontally mirrored frame (its own tracking graph,
+            on a worker thread) and return the mean of the two results, mapped back
+            (x' = W − x, partners swapped by :func:`mirror_permutation`). MediaPipe's lip
+            landmarks have a left/right-asymmetric, pose-dependent bias that the mean partly
+            cancels (closed loop: lip landmark error 53 → 48 %, fitted gap r 0.941 → 0.958);
+            a face the mirror pass misses keeps the single-pass landmarks.
 
     Call :meth:`reset` between videos (``track_landmarks`` does) so that tracking state never
     crosses from one video into the next. Close it (or use ``with``) to free the graphs.
