@@ -79,6 +79,7 @@ def _load(path: str) -> dict[str, Any]:
 
 def _prepare(d: dict[str, Any], fm: Any, lips: np.ndarray) -> dict[str, Any]:
     """The fit on MediaPipe's landmarks, and the lip points in its head-aligned image frame."""
+    from stylespeaker.model.corpus.synthetic_video import project_truth
     from stylespeaker.reconstruction.fitting import fit_track
 
     fit = fit_track(d["landmarks"], d["valid"], d["times"], fm)
@@ -88,8 +89,7 @@ def _prepare(d: dict[str, Any], fm: Any, lips: np.ndarray) -> dict[str, Any]:
     R = P[:, :3, :3] / np.cbrt(np.linalg.det(P[:, :3, :3]))[:, None, None]
     L = d["landmarks"].astype(np.float64)
     u = np.einsum("tij,tvj->tvi", Mi, L[:, lips, :2] - c[:, None])
-    Pt = d["pose"]
-    q = d["vertices"].astype(np.float64) @ np.swapaxes(Pt[:, :3, :3], -1, -2) + Pt[:, None, :3, 3]
+    q = project_truth(d["clip"])
     ut = np.einsum("tij,tvj->tvi", Mi, q[:, lips, :2] - c[:, None])
     return {"fit": fit, "M": M, "R": R, "u": u, "ut": ut}
 

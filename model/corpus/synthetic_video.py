@@ -43,8 +43,8 @@ from ...reconstruction.render import Light, OrthographicCamera, random_light, re
 
 __all__ = [
     "HeadMotion", "HoleCaps", "SyntheticClip", "head_motion", "hole_caps", "paint_lips",
-    "render_clip", "render_motion", "compare_reconstruction", "true_landmarks", "rotation_xyz",
-    "speech_curves", "talking_light",
+    "render_clip", "render_motion", "compare_reconstruction", "project_truth",
+    "true_landmarks", "rotation_xyz", "speech_curves", "talking_light",
 ]
 
 #: RGB (0..1) of the mouth interior cap.
@@ -659,6 +659,14 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
 
 
 
+def project_truth(clip: SyntheticClip, n: int | None = None) -> np.ndarray:
+    """(T, V, 3) float64: the true mesh of the first ``n`` frames through the true pose
+    (x, y image pixels, z camera depth in pixels)."""
+    P = clip.pose[:n].astype(np.float64)
+    v = clip.vertices[:n].astype(np.float64)
+    return v @ np.swapaxes(P[:, :3, :3], -1, -2) + P[:, None, :3, 3]
+
+
 def true_landmarks(clip: SyntheticClip, noise_px: float = 0.0,
                    rng: np.random.Generator | int | None = None) -> np.ndarray:
     """The landmarks a perfect landmarker would return on ``clip``: (T, 478, 3) float32.
@@ -670,8 +678,7 @@ def true_landmarks(clip: SyntheticClip, noise_px: float = 0.0,
     """
     from ...reconstruction.face_model import build_face_model_arrays
 
-    P = clip.pose.astype(np.float64)
-    q = clip.vertices.astype(np.float64) @ np.swapaxes(P[:, :3, :3], -1, -2) + P[:, None, :3, 3]
+    q = project_truth(clip)
     reg = build_face_model_arrays().regions
     eyes = [q[:, reg[k]].mean(1, keepdims=True) for k in ("eye_right", "eye_left")]
     out = np.concatenate([q] + [np.repeat(e, 5, 1) for e in eyes], 1)
@@ -784,7 +791,7 @@ def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: 
         V = clip.vertices.shape[1]
         L = np.asarray(landmarks[:n, :V], np.float64)
         tv = clip.vertices[:n].astype(np.float64)
-        q = tv @ np.swapaxes(P_true[:, :3, :3], -1, -2) + P_true[:, None, :3, 3]
+        q = project_truth(clip, n)
         extra["truth_reprojection_rmse_px"] = float(np.median(
             np.sqrt(((q[..., :2] - L[..., :2]) ** 2).sum(-1).mean(-1))[ok]))
         x = np.einsum("tij,tvj->tvi", np.linalg.inv(P_true[:, :3, :3]),

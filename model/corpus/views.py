@@ -55,9 +55,9 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _one_view(args: tuple[str, np.ndarray, float, int, tuple[int, int], str, int]) -> int:
+def _one_view(args: tuple[str, np.ndarray, float, int, tuple[int, int], int]) -> int:
     """Render + reconstruct one sequence; writes ``out`` and returns its frame count."""
-    out, vertices, fps, seed, size, _, supersample = args
+    out, vertices, fps, seed, size, supersample = args
     from ...reconstruction.landmarks import FaceLandmarker
     from ...reconstruction.reconstruct import reconstruct_video
     from .synthetic_video import render_motion
@@ -119,24 +119,22 @@ def build_reference_views(data_dir: str | os.PathLike[str], *, per_speaker: int 
     fps = float(index.fps)
     out = root / VIEWS_DIR
     with atomic_dir(out, force) as tmp:
-        jobs = []
-        for k, s in enumerate(chosen):
-            verts = index.load(s).vertices.astype(np.float32)
-            jobs.append((str(tmp / f"{s.id}.npy"), verts, fps, seed * 1_000_003 + k,
-                         tuple(size), s.id, int(supersample)))
+        ids = [s.id for s in chosen]
+        jobs = ((str(tmp / f"{s.id}.npy"), index.load(s).vertices.astype(np.float32), fps,
+                 seed * 1_000_003 + k, tuple(size), int(supersample))
+                for k, s in enumerate(chosen))
         frames: dict[str, int] = {}
-        if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
-                                     initargs=(1,)) as ex:
-                for i, n in enumerate(ex.map(_one_view, jobs)):
-                    frames[jobs[i][5]] = n
-                    if progress is not None:
-                        progress("views", i + 1, len(jobs))
-        else:
-            for i, job in enumerate(jobs):
-                frames[job[5]] = _one_view(job)
+        ex = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                 initargs=(1,)) if workers > 1 else None
+        try:
+            counts = ex.map(_one_view, jobs) if ex is not None else map(_one_view, jobs)
+            for i, (sid, n) in enumerate(zip(ids, counts, strict=True)):
+                frames[sid] = n
                 if progress is not None:
-                    progress("views", i + 1, len(jobs))
+                    progress("views", i + 1, len(ids))
+        finally:
+            if ex is not None:
+                ex.shutdown()
         meta = {"format": FORMAT, "version": VERSION, "tool_version": tool_version(),
                 "split": split, "per_speaker": per_speaker, "seed": seed,
                 "size": list(size), "supersample": int(supersample), "fps": fps,
