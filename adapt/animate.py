@@ -49,8 +49,9 @@ from stylespeaker.adapt.extract import (
     run_batch,
 )
 from stylespeaker.adapt.style_file import StyleFile, check_compatible, load_style, mix_styles
-from stylespeaker.reconstruction.audio import AUDIO_SUFFIXES, Audio, load_audio, resample
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.media import AUDIO_SUFFIXES
+from stylespeaker.reconstruction.audio import Audio, load_audio, resample
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 
 log = logging.getLogger(__name__)

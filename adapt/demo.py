@@ -40,9 +40,9 @@ import numpy as np
 import torch
 
 from stylespeaker.adapt.extract import CheckpointLike, LoadedModel, Progress, load_model
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path
 from stylespeaker.model.checkpoint import default_checkpoint
-from stylespeaker.reconstruction.errors import InputError
-from stylespeaker.reconstruction.fileio import atomic_path
 
 #: seed of the reference speaker (identity, style, sentences, head motion, light)
 REFERENCE_SEED = 7_770_001

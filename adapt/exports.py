@@ -37,8 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from ..reconstruction.errors import InputError
-from ..reconstruction.fileio import atomic_path, check_output
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path, check_output
+
 from ..reconstruction.mesh_sequence import MeshSequence
 
 log = logging.getLogger(__name__)

@@ -33,11 +33,11 @@ import numpy as np
 import torch
 
 from stylespeaker.adapt.style_file import CheckpointRef, StyleFile, StyleSource, pool_styles
+from stylespeaker.common.device import resolve_device
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import check_output
 from stylespeaker.model.checkpoint import Checkpoint, load_checkpoint
-from stylespeaker.model.evaluate import resolve_device
 from stylespeaker.model.network import StyleSpeaker
-from stylespeaker.reconstruction.errors import InputError
-from stylespeaker.reconstruction.fileio import check_output
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence, load_mesh_sequence
 
 Progress = Callable[[str, int, int], None]

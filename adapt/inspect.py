@@ -27,8 +27,8 @@ import torch
 from stylespeaker.adapt.animate import StyleLike, resolve_styles
 from stylespeaker.adapt.extract import CheckpointLike, LoadedModel, load_model, primitive_weights_of
 from stylespeaker.adapt.style_file import StyleFile, check_compatible
-from stylespeaker.reconstruction.errors import InputError
-from stylespeaker.reconstruction.fileio import atomic_path, check_output
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path, check_output
 
 
 def _checked(styles: StyleLike | Sequence[StyleLike],

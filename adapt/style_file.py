@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from stylespeaker.reconstruction.errors import InputError
-from stylespeaker.reconstruction.fileio import atomic_path, read_json
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path, read_json
 
 FORMAT = "stylespeaker-style"
 VERSION = 1

@@ -17,7 +17,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -192,7 +192,7 @@ def render(
     force: Force = False,
 ) -> None:
     """Render a MeshSequence to an H.264 mp4 (512×512, smooth shaded), optionally with audio."""
-    from stylespeaker.reconstruction.fileio import check_output
+    from stylespeaker.common.fileio import check_output
     from stylespeaker.reconstruction.mesh_sequence import load_mesh_sequence
     from stylespeaker.reconstruction.render import render_mesh_sequence
 
@@ -352,11 +352,11 @@ def evaluate(
     Test-B: one fixed sentence per unseen speaker, not scored)."""
     import json
 
+    from stylespeaker.common.fileio import check_output
     from stylespeaker.model.checkpoint import load_checkpoint
     from stylespeaker.model.datasets import open_dataset
     from stylespeaker.model.evaluate import evaluate as run_eval
     from stylespeaker.model.evaluate import metrics_table_markdown, write_metrics
-    from stylespeaker.reconstruction.fileio import check_output
 
     if split not in ("test-a", "test-b", "val"):
         raise InputError("--split", f"unknown split {split!r} (use test-a, test-b or val)")
@@ -409,7 +409,7 @@ def extract_style_cmd(
     """Extract a speaker's style (S_r, π and neutral face) from reference video(s), no
     fine-tuning."""
     from stylespeaker.adapt.extract import extract_style, extract_styles_batch, load_model
-    from stylespeaker.reconstruction.fileio import check_output
+    from stylespeaker.common.fileio import check_output
 
     ckpt = checkpoint if checkpoint is not None else default_checkpoint()
     dev = resolve_device(device)
@@ -468,7 +468,7 @@ def animate(
     from stylespeaker.adapt.animate import animate_batch
     from stylespeaker.adapt.exports import FORMATS, export, resolve_format
     from stylespeaker.adapt.extract import load_model
-    from stylespeaker.reconstruction.fileio import check_output
+    from stylespeaker.common.fileio import check_output
 
     if not style:
         raise InputError("--style", "give at least one --style STYLE.json")
@@ -542,7 +542,7 @@ def inspect(
 
     from stylespeaker.adapt.extract import load_model
     from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
-    from stylespeaker.reconstruction.fileio import check_output
+    from stylespeaker.common.fileio import check_output
 
     if plot is not None:
         check_output(plot, force)

@@ -16,7 +16,7 @@ A checkpoint is a directory:
   ``weights_sha256`` (of ``model.safetensors``; style files record it), ``training``.
 - ``metrics.json``: validation (and other) metrics of these weights.
 
-The whole directory is written with :func:`~stylespeaker.reconstruction.fileio.atomic_dir`, so
+The whole directory is written with :func:`~stylespeaker.common.fileio.atomic_dir`, so
 a reader never sees a half-written checkpoint. :func:`load_checkpoint` also accepts a training
 output folder (``stylespeaker train … -o DIR``): it then loads ``DIR/best`` (else ``DIR/last``).
 
@@ -41,8 +41,9 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch import Tensor, nn
 
-from ..reconstruction.errors import InputError
-from ..reconstruction.fileio import atomic_dir, atomic_path
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_dir, atomic_path
+
 from .config import ModelConfig
 from .network import StyleSpeaker
 

@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from ..reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 
 AUDIO_KINDS = ("mel", "wavlm")
 FEEDBACK_KINDS = ("none", "motion")

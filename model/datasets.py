@@ -31,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from ..reconstruction.errors import InputError
-from ..reconstruction.fileio import read_json
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import read_json
+
 from .corpus import layout as L
 
 KINDS = ("auto", "synthetic", "vocaset", "biwi", "generic")

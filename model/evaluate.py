@@ -41,8 +41,10 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from ..reconstruction.errors import InputError
-from ..reconstruction.fileio import atomic_path
+from stylespeaker.common.device import resolve_device
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path
+
 from .datasets import DatasetIndex, Sample, SequenceInfo
 from .metrics import METRIC_KEYS, SequenceMetrics, pool, sequence_metrics
 from .network import StyleSpeaker
@@ -210,20 +212,6 @@ class ModelPredictor:
             frame_lengths=torch.tensor([inp.num_frames], device=dev),
             alpha=self.alpha, use_cache=True)
         return out.vertices[0].float().cpu().numpy()
-
-
-def resolve_device(device: str | torch.device) -> torch.device:
-    """``"auto"`` → CUDA if available else CPU; ``"cuda"`` without CUDA → InputError."""
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device", "CUDA is not available on this machine")
-    try:
-        return torch.device(device)
-    except RuntimeError:
-        raise InputError("--device", f"unknown device {device!r} (auto, cpu or cuda)") from None
 
 
 # ─────────────────────────────────────── regions ───────────────────────────────────────
@@ -471,5 +459,5 @@ def write_metrics(result: Mapping[str, Any], path: str | os.PathLike[str],
 __all__ = [
     "SPLITS", "MeanMotionPredictor", "ModelPredictor", "PredictionInput", "Predictor",
     "Progress", "ZeroMotionPredictor", "default_regions", "evaluate", "evaluation_plan",
-    "metrics_table_markdown", "read_region", "resolve_device", "result_units", "write_metrics",
+    "metrics_table_markdown", "read_region", "result_units", "write_metrics",
 ]

@@ -44,8 +44,9 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from ..reconstruction.errors import InputError
-from ..reconstruction.fileio import atomic_path
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path
+
 from .checkpoint import (
     load_optimizer_tensors,
     load_train_state,

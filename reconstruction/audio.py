@@ -16,13 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.media import SNDFILE_SUFFIXES
 
 SAMPLE_RATE = 16000
-#: suffixes read directly by libsndfile; everything else is decoded by ffmpeg
-SNDFILE_SUFFIXES = {".wav", ".flac", ".ogg", ".oga", ".aiff", ".aif"}
-AUDIO_SUFFIXES = SNDFILE_SUFFIXES | {".mp3", ".m4a", ".aac", ".opus", ".webm", ".mp4", ".mov",
-                                     ".mkv", ".avi", ".mpg"}
+
 
 
 @dataclass(frozen=True)

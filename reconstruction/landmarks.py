@@ -45,7 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
+from stylespeaker.common.errors import InputError
+
 from .video import VideoReader
 
 __all__ = ["N_LANDMARKS", "FaceLandmarker", "LandmarkTrack", "detect_landmarks",

@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .fileio import atomic_dir, atomic_path
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_dir, atomic_path
 
 FORMAT_VERSION = 1
 REQUIRED_KEYS = ("version", "vertices", "faces", "fps", "template", "units")

@@ -21,9 +21,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import InputError
+from stylespeaker.common.device import resolve_device
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path, check_output
+from stylespeaker.common.validate import check_fps
+
 from .face_model import FaceModel, load_face_model
-from .fileio import atomic_path, check_output
 from .fitting import FitOptions, FitResult, fit_track, interpolate_poses, resample_plan
 from .landmarks import FaceLandmarker, LandmarkTrack, track_landmarks
 from .mesh_sequence import MeshSequence
@@ -49,18 +52,6 @@ def tool_version() -> str:
         return version("stylespeaker")
     except Exception:  # noqa: BLE001 - metadata missing in odd installs
         return "unknown"
-
-
-def _resolve_device(device: str | torch.device) -> torch.device:
-    if isinstance(device, torch.device):
-        return device
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device not in ("cpu", "cuda") and not str(device).startswith("cuda:"):
-        raise ValueError(f"unknown device {device!r} (auto, cpu or cuda)")
-    if str(device).startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' requested but CUDA is not available")
-    return torch.device(device)
 
 
 class _TimedFrames:
@@ -160,13 +151,10 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
         InputError: everything the video and landmark stages refuse (missing, empty,
             truncated, still image, no face, face in < 50 % of frames...), and a one-frame
             video (``a single frame: cannot estimate a neutral face``).
-        ValueError: bad ``fps`` or ``device``.
+        InputError: (``--fps``, ``--device``) a bad ``fps`` or ``device``.
     """
-    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not math.isfinite(fps) \
-            or fps <= 0:
-        raise ValueError(f"fps must be a finite number > 0, got {fps!r}")
-    fps = float(fps)
-    dev = _resolve_device(device)
+    fps = check_fps(fps)
+    dev = resolve_device(device)
     opt = options or FitOptions()
     t_start = time.perf_counter()
     track, decode_s, track_s = _track(path, landmarker, progress, mirror)

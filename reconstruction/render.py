@@ -35,8 +35,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from .errors import InputError
-from .fileio import check_output
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import check_output
+
 from .video_writer import AudioInput, Mp4Writer
 
 ArrayLike = np.ndarray | torch.Tensor | Sequence[Any]

@@ -38,7 +38,8 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .errors import InputError  # noqa: E402
+from stylespeaker.common.errors import InputError  # noqa: E402
+from stylespeaker.common.media import VIDEO_SUFFIXES  # noqa: E402
 
 __all__ = [
     "VIDEO_SUFFIXES",
@@ -50,9 +51,6 @@ __all__ = [
     "probe_video",
     "read_video",
 ]
-
-#: Suffixes tested here; content, not the suffix, decides whether a file is read.
-VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".avi", ".mpg", ".mpeg", ".mkv", ".webm")
 
 # Magic numbers of still images; FFmpeg would happily decode them as a one-frame "video".
 _IMAGE_MAGIC: tuple[tuple[int, bytes, str], ...] = (

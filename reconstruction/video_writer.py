@@ -25,8 +25,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from .errors import InputError
-from .fileio import atomic_path, check_output
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_path, check_output
 
 #: a file path, or (samples (N,) or (N, channels), sample_rate in Hz)
 AudioInput = str | os.PathLike | tuple[Any, int]

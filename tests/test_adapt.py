@@ -22,7 +22,7 @@ from stylespeaker.adapt.extract import (
 )
 from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
 from stylespeaker.adapt.style_file import CheckpointRef, load_style
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence, load_mesh_sequence
 
 SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"

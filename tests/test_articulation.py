@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.model.corpus import articulation as A
 from stylespeaker.model.corpus.phonemes import lookup
 from stylespeaker.model.corpus.styles import SpeakerStyle, SpeechCondition, sample_style
 from stylespeaker.model.corpus.tts import PhoneSegment
-from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.face_model import load_face_model
 
 HAS_TTS = importlib.util.find_spec("espeakng_loader") is not None

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import soundfile as sf
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.audio import load_audio
-from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.video import ffmpeg_exe
 
 

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.model.corpus import layout as L
 from stylespeaker.model.corpus.synth import SMALL, split_counts, synth_corpus
-from stylespeaker.reconstruction.errors import InputError
 
 pytest.importorskip("espeakng_loader")
 

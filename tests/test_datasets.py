@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.model import datasets as D
 from stylespeaker.model.corpus import layout as L
-from stylespeaker.reconstruction.errors import InputError
 
 HAS_TTS = importlib.util.find_spec("espeakng_loader") is not None
 HAS_MP = importlib.util.find_spec("mediapipe") is not None

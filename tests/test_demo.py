@@ -22,7 +22,7 @@ from stylespeaker.adapt import demo as demo_mod
 from stylespeaker.adapt.demo import make_speech, run_demo
 from stylespeaker.adapt.style_file import load_style
 from stylespeaker.cli.main import app
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence, load_mesh_sequence
 
 runner = CliRunner()

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 import torch
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.model import evaluate as E
 from stylespeaker.model import metrics as M
 from stylespeaker.model.config import ModelConfig
 from stylespeaker.model.corpus import layout as L
 from stylespeaker.model.datasets import DatasetIndex, open_dataset
 from stylespeaker.model.network import StyleSpeaker
-from stylespeaker.reconstruction.errors import InputError
 
 HAS_TTS = importlib.util.find_spec("espeakng_loader") is not None
 TOP_KEYS = {"split", "checkpoint", "n_sequences", "metrics", "per_sequence"}

@@ -15,7 +15,7 @@ import torch
 import trimesh
 
 from stylespeaker.adapt import exports as ex
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 

@@ -14,7 +14,7 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.fitting import (
     CANONICAL_TO_IMAGE,
@@ -217,8 +217,10 @@ def test_bad_inputs_pass_through_as_input_error(tmp_path):
         with pytest.raises(InputError):
             reconstruct_to_file(p, out, report_path=tmp_path / f"{p.stem}.json", device="cpu")
         assert not out.exists() and not (tmp_path / f"{p.stem}.json").exists()
-    with pytest.raises(ValueError, match="fps"):
+    with pytest.raises(InputError, match="--fps"):
         reconstruct_video(text, fps=0.0)
+    with pytest.raises(InputError, match="--device"):
+        reconstruct_video(text, device="tpu")
 
 
 def _one_frame_video(path) -> None:

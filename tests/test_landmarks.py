@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import skimage.data
 
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.landmarks import (
     N_LANDMARKS,
     FaceLandmarker,

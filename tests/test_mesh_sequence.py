@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.mesh_sequence import (
     MeshSequence,
     load_mesh_sequence,

@@ -12,7 +12,7 @@ import pytest
 import torch
 import trimesh
 
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.render import (
     DEFAULT_BACKGROUND,
     Light,

@@ -17,7 +17,7 @@ from stylespeaker.adapt.style_file import (
     pool_styles,
     softmax,
 )
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 
 REF = CheckpointRef(name="default", sha256="ab" * 32, style_dim=4, primitives=3)
 

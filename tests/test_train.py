@@ -13,11 +13,11 @@ import torch
 from conftest import TINY_TRAIN
 from safetensors.torch import load_file, save_file
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.model import checkpoint as C
 from stylespeaker.model.config import ConfigError, ModelConfig
 from stylespeaker.model.network import StyleSpeaker
 from stylespeaker.model.train import TrainConfig, _Loader, motion_rms, train
-from stylespeaker.reconstruction.errors import InputError
 from stylespeaker.reconstruction.face_model import MODEL_ID
 
 TINY = {**TINY_TRAIN, "epochs": 2, "batch_size": 8}

@@ -7,8 +7,8 @@ import pytest
 
 pytest.importorskip("espeakng_loader")
 
+from stylespeaker.common.errors import InputError  # noqa: E402
 from stylespeaker.model.corpus import tts  # noqa: E402
-from stylespeaker.reconstruction.errors import InputError  # noqa: E402
 
 TEXT = "The baker bought some orange juice by the harbour!"
 

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stylespeaker.reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 from stylespeaker.reconstruction.video import (
     VideoReader,
     extract_audio,

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stylespeaker.common.errors import InputError
 from stylespeaker.model.corpus.views import (
     VIEWS_DIR,
     VIEWS_META,
@@ -17,7 +18,6 @@ from stylespeaker.model.corpus.views import (
     load_view_index,
 )
 from stylespeaker.model.datasets import open_dataset
-from stylespeaker.reconstruction.errors import InputError
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -39,8 +39,9 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from ...reconstruction.errors import InputError
-from ...reconstruction.fileio import read_json
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import read_json
+
 from .phonemes import lookup
 from .styles import SpeakerStyle, SpeechCondition
 from .tts import PhoneSegment

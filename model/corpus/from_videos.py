@@ -39,9 +39,10 @@ from typing import Any
 
 import numpy as np
 
-from ...reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_dir, check_output
+
 from ...reconstruction.face_model import load_face_model
-from ...reconstruction.fileio import atomic_dir, check_output
 from . import layout as L
 
 GENERATOR = "stylespeaker.model.corpus.from_videos"
@@ -134,7 +135,7 @@ def _read_unseen(video_dir: Path, speakers: list[str]) -> set[str]:
 
 
 def _scan(video_dir: Path) -> tuple[dict[str, list[Path]], list[str]]:
-    from ...reconstruction.video import VIDEO_SUFFIXES
+    from stylespeaker.common.media import VIDEO_SUFFIXES
 
     if not video_dir.exists():
         raise InputError(video_dir, "video folder not found")

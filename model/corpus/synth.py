@@ -31,9 +31,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from ...reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_dir, check_output
+
 from ...reconstruction.face_model import load_face_model
-from ...reconstruction.fileio import atomic_dir, check_output
 from . import layout as L
 from .articulation import articulate
 from .augment import augment as augment_audio

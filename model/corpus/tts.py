@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import resample_poly
 
-from ...reconstruction.errors import InputError
+from stylespeaker.common.errors import InputError
 
 SAMPLE_RATE = 16000
 """Sample rate (Hz) of every :class:`Utterance`."""

@@ -35,8 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from ...reconstruction.errors import InputError
-from ...reconstruction.fileio import atomic_dir
+from stylespeaker.common.errors import InputError
+from stylespeaker.common.fileio import atomic_dir
 
 VIEWS_DIR = "reference_views"
 VIEWS_META = "views.json"

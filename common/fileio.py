@@ -14,7 +14,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import InputError
+from stylespeaker.common.errors import InputError
 
 
 def _umask_mode(directory: bool) -> int:
