@@ -33,16 +33,19 @@ import json
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from stylespeaker.adapt.extract import CheckpointLike, LoadedModel, Progress, load_model
+from stylespeaker.adapt.extract import load_model
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path
+from stylespeaker.common.progress import Progress, report
 from stylespeaker.model.checkpoint import default_checkpoint
+from stylespeaker.model.inference import CheckpointLike, InferenceModel
 
 #: seed of the reference speaker (identity, style, sentences, head motion, light)
 REFERENCE_SEED = 7_770_001
@@ -114,8 +117,162 @@ def _stage(progress: Progress | None, stage: str) -> Callable[[int, int], None] 
     return lambda done, total: progress(stage, done, total)
 
 
-def run_demo(out_dir: str | os.PathLike[str], checkpoint: CheckpointLike | LoadedModel | None
-             = None, device: str | torch.device = "auto", force: bool = False,
+def _check_options(reference_s: float, speech_s: float, size: int) -> None:
+    for name, val in (("reference_s", reference_s), ("speech_s", speech_s)):
+        if not 0.5 <= float(val) <= 60.0:
+            raise InputError(name, f"must be in [0.5, 60] s, got {val}")
+    if not 64 <= int(size) <= 2048:
+        raise InputError("size", f"must be in [64, 2048] px, got {size}")
+
+
+def _prepare_out(out: Path, force: bool) -> None:
+    if out.exists() and not force:
+        raise InputError(out, "output exists (use --force to overwrite)")
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is not a folder")
+
+
+@dataclass
+class _Demo:
+    """One demo run: the model, where it writes, and what each step left for the next.
+
+    Each step method writes its outputs, records them in ``paths`` (in the order written)
+    and its wall time in ``times``.
+    """
+
+    im: InferenceModel
+    out: Path
+    force: bool
+    progress: Progress | None
+    paths: dict[str, Path] = field(default_factory=dict)
+    times: dict[str, float] = field(default_factory=dict)
+    facts: dict[str, Any] = field(default_factory=dict)
+    _clock: float = field(default_factory=time.perf_counter)
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.times[name] = round(now - self._clock, 2)
+        self._clock = now
+
+    def write_text(self, name: str, filename: str, text: str) -> None:
+        with atomic_path(self.out / filename, self.force) as tmp:
+            tmp.write_text(text)
+        self.paths[name] = self.out / filename
+
+    def examples(self, reference_s: float, speech_s: float) -> None:
+        """1. The reference video of an unseen synthetic speaker and the TTS speech."""
+        from stylespeaker.model.corpus.synthetic_video import render_clip
+
+        ex = self.out / "examples"
+        try:
+            ex.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise InputError(self.out, f"cannot create the folder: {e.strerror or e}") from None
+        report(self.progress, "examples", 0, 2)
+        clip = render_clip(ex / "reference.mp4", REFERENCE_SEED, duration_s=float(reference_s),
+                           fps=self.im.fps, max_yaw_deg=20.0, max_pitch_deg=8.0,
+                           max_roll_deg=4.0, force=self.force)
+        self.paths["reference_video"] = clip.video
+        report(self.progress, "examples", 1, 2)
+        wav, text, dur = make_speech(ex / "speech.wav", float(speech_s), avoid=clip.text,
+                                     force=self.force)
+        self.paths["speech"] = wav
+        self.write_text("speech_text", "examples/speech.txt", text + "\n")
+        report(self.progress, "examples", 2, 2)
+        self.facts.update(clip=clip, speech_text=text, speech_s=dur)
+        self.lap("examples")
+
+    def reconstruct_and_extract(self) -> Any:
+        """2–3. The reference video → reference.npz / .json → style.json."""
+        from stylespeaker.adapt.extract import extract_style
+        from stylespeaker.reconstruction.reconstruct import reconstruct_to_file
+
+        ref_npz, ref_json = self.out / "reference.npz", self.out / "reference.json"
+        seq, rep = reconstruct_to_file(self.paths["reference_video"], ref_npz, fps=self.im.fps,
+                                       report_path=ref_json, force=self.force,
+                                       device=self.im.device, progress=self.progress)
+        self.paths["reference"], self.paths["reference_report"] = ref_npz, ref_json
+        self.facts.update(reference_frames=int(seq.num_frames), report=rep)
+        self.lap("reconstruct")
+        style = extract_style([ref_npz], self.im, name="demo_speaker", progress=self.progress)
+        self.paths["style"] = style.save(self.out / "style.json", force=self.force)
+        self.lap("extract_style")
+        return style
+
+    def animate(self, style: Any, size: int, glb: bool) -> None:
+        """4. The speech in that style → animation.npz, the textured mp4, the glb."""
+        from stylespeaker.adapt.animate import animate
+        from stylespeaker.adapt.exports import export
+        from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
+        from stylespeaker.reconstruction.render import render_mesh_sequence
+
+        warnings: list[str] = []
+        wav = self.paths["speech"]
+        seq = animate(wav, [style], self.im, progress=self.progress,
+                      on_warning=warnings.append)
+        self.paths["animation"] = export(seq, self.out / "animation.npz", force=self.force)
+        self.lap("animate")
+        kwargs: dict[str, Any] = {}
+        fm = load_face_model()
+        if seq.num_vertices == fm.num_vertices and len(seq.faces):
+            kwargs.update(uv=fm.arrays.uv, texture=astronaut_texture())
+        self.paths["video"] = render_mesh_sequence(
+            seq, self.out / "animation.mp4", audio=wav, size=int(size), force=self.force,
+            device=self.im.device, progress=_stage(self.progress, "render"), **kwargs)
+        self.lap("render")
+        if glb:
+            self.paths["glb"] = export(seq, self.out / "animation.glb", force=self.force,
+                                       progress=_stage(self.progress, "export"))
+            self.lap("glb")
+        self.facts.update(animation={"frames": int(seq.num_frames), "fps": float(seq.fps),
+                                     "alpha": float(seq.meta["alpha"]), "warnings": warnings})
+
+    def inspect(self) -> None:
+        """5. inspect.png, inspect.txt (the table), inspect.json (its rows)."""
+        from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
+
+        report(self.progress, "inspect", 0, 1)
+        style = self.paths["style"]
+        rows = inspect_styles([style], self.im, device=self.im.device)
+        self.paths["inspect_plot"] = plot_styles([style], self.im, self.out / "inspect.png",
+                                                 force=self.force, device=self.im.device)
+        self.write_text("inspect_table", "inspect.txt", format_table(rows) + "\n")
+        self.write_text("inspect_json", "inspect.json", json.dumps(_finite(rows), indent=1)
+                        + "\n")
+        report(self.progress, "inspect", 1, 1)
+        self.lap("inspect")
+
+    def summary(self, reference_s: float, total_s: float) -> None:
+        """6. demo.json: seeds, texts, checkpoint, frame counts, per-stage wall times."""
+        self.times["total"] = round(total_s, 2)
+        clip, rep = self.facts["clip"], self.facts["report"]
+        rmse = rep.get("reprojection_rmse_px", {})
+        ckpt = self.im.checkpoint
+        summary = {
+            "tool": "stylespeaker.adapt.demo",
+            "checkpoint": {"name": self.im.name, "path": str(ckpt.path) if ckpt else None,
+                           "sha256": ckpt.sha256 if ckpt else None},
+            "device": str(self.im.device),
+            "reference": {"video": str(clip.video), "seed": REFERENCE_SEED,
+                          "duration_s": float(reference_s),
+                          "frames": self.facts["reference_frames"], "text": clip.text,
+                          "detection_rate": rep.get("detection_rate"),
+                          "reprojection_rmse_px_median": rmse.get("median")
+                          if isinstance(rmse, dict) else None},
+            "speech": {"wav": str(self.paths["speech"]), "seed": SPEECH_SEED,
+                       "voice": SPEECH_VOICE, "duration_s": round(self.facts["speech_s"], 3),
+                       "text": self.facts["speech_text"]},
+            "animation": self.facts["animation"],
+            "wall_s": self.times,
+            "outputs": {k: str(v) for k, v in self.paths.items()},
+        }
+        self.write_text("summary", "demo.json",
+                        json.dumps(_finite(summary), indent=1, default=_json_default) + "\n")
+
+
+def run_demo(out_dir: str | os.PathLike[str],
+             checkpoint: CheckpointLike | InferenceModel | None = None,
+             device: str | torch.device = "auto", force: bool = False,
              progress: Progress | None = None, *, reference_s: float = REFERENCE_S,
              speech_s: float = SPEECH_S, size: int = RENDER_SIZE,
              glb: bool = True) -> dict[str, Path]:
@@ -124,9 +281,9 @@ def run_demo(out_dir: str | os.PathLike[str], checkpoint: CheckpointLike | Loade
     Args:
         out_dir: the output folder; it must not exist unless ``force`` (then files in it are
             overwritten, nothing else is removed).
-        checkpoint: a checkpoint folder, a training run folder, a loaded ``Checkpoint`` or a
-            :class:`LoadedModel`; default: :func:`default_checkpoint`.
-        device: ``auto`` | ``cpu`` | ``cuda`` (ignored when a LoadedModel is given).
+        checkpoint: a checkpoint folder, a training run folder, a loaded ``Checkpoint`` or an
+            :class:`InferenceModel`; default: :func:`default_checkpoint`.
+        device: ``auto`` | ``cpu`` | ``cuda`` (ignored when an InferenceModel is given).
         force: write into an existing ``out_dir``.
         progress: ``progress(stage, done, total)``; stages ``examples``, the reconstruction's
             (``landmarks``, ``fit``, ``resample``), ``references``, ``windows``, ``render``,
@@ -146,131 +303,18 @@ def run_demo(out_dir: str | os.PathLike[str], checkpoint: CheckpointLike | Loade
         InputError: existing ``out_dir`` without ``force``, no default checkpoint, an unusable
             checkpoint or device, TTS unavailable, or a failing step (each names its file).
     """
-    from stylespeaker.adapt.animate import animate
-    from stylespeaker.adapt.exports import export
-    from stylespeaker.adapt.extract import extract_style
-    from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
-    from stylespeaker.model.corpus.synthetic_video import render_clip
-    from stylespeaker.reconstruction.face_model import astronaut_texture, load_face_model
-    from stylespeaker.reconstruction.reconstruct import reconstruct_to_file
-    from stylespeaker.reconstruction.render import render_mesh_sequence
-
-    for name, val in (("reference_s", reference_s), ("speech_s", speech_s)):
-        if not 0.5 <= float(val) <= 60.0:
-            raise InputError(name, f"must be in [0.5, 60] s, got {val}")
-    if not 64 <= int(size) <= 2048:
-        raise InputError("size", f"must be in [64, 2048] px, got {size}")
+    _check_options(reference_s, speech_s, size)
     out = Path(out_dir)
-    if out.exists() and not force:
-        raise InputError(out, "output exists (use --force to overwrite)")
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is not a folder")
+    _prepare_out(out, force)
     t_start = time.perf_counter()
-    lm = load_model(checkpoint if checkpoint is not None else default_checkpoint(), device)
-    fps = float(lm.checkpoint.fps)
-    ex = out / "examples"
-    try:
-        ex.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(out, f"cannot create the folder: {e.strerror or e}") from None
-    paths: dict[str, Path] = {}
-    times: dict[str, float] = {}
-    clock = [time.perf_counter()]
-
-    def lap(name: str) -> None:
-        now = time.perf_counter()
-        times[name] = round(now - clock[0], 2)
-        clock[0] = now
-
-    # 1. example media
-    if progress is not None:
-        progress("examples", 0, 2)
-    clip = render_clip(ex / "reference.mp4", REFERENCE_SEED, duration_s=float(reference_s),
-                       fps=fps, max_yaw_deg=20.0, max_pitch_deg=8.0, max_roll_deg=4.0,
-                       force=force)
-    paths["reference_video"] = clip.video
-    if progress is not None:
-        progress("examples", 1, 2)
-    wav, speech_text, speech_dur = make_speech(ex / "speech.wav", float(speech_s),
-                                               avoid=clip.text, force=force)
-    paths["speech"] = wav
-    with atomic_path(ex / "speech.txt", force) as tmp:
-        tmp.write_text(speech_text + "\n")
-    paths["speech_text"] = ex / "speech.txt"
-    if progress is not None:
-        progress("examples", 2, 2)
-    lap("examples")
-
-    # 2. reconstruction
-    ref_npz, ref_json = out / "reference.npz", out / "reference.json"
-    ref_seq, report = reconstruct_to_file(clip.video, ref_npz, fps=fps, report_path=ref_json,
-                                          force=force, device=lm.device, progress=progress)
-    paths["reference"], paths["reference_report"] = ref_npz, ref_json
-    lap("reconstruct")
-
-    # 3. style
-    style = extract_style([ref_npz], lm, name="demo_speaker", progress=progress)
-    paths["style"] = style.save(out / "style.json", force=force)
-    lap("extract_style")
-
-    # 4. animation (+ render, + glb)
-    warnings: list[str] = []
-    seq = animate(wav, [style], lm, progress=progress, on_warning=warnings.append)
-    paths["animation"] = export(seq, out / "animation.npz", force=force)
-    lap("animate")
-    kwargs: dict[str, Any] = {}
-    fm = load_face_model()
-    if seq.num_vertices == fm.num_vertices and len(seq.faces):
-        kwargs.update(uv=fm.arrays.uv, texture=astronaut_texture())
-    paths["video"] = render_mesh_sequence(seq, out / "animation.mp4", audio=wav,
-                                          size=int(size), force=force, device=lm.device,
-                                          progress=_stage(progress, "render"), **kwargs)
-    lap("render")
-    if glb:
-        paths["glb"] = export(seq, out / "animation.glb", force=force,
-                              progress=_stage(progress, "export"))
-        lap("glb")
-
-    # 5. inspection
-    if progress is not None:
-        progress("inspect", 0, 1)
-    rows = inspect_styles([paths["style"]], lm, device=lm.device)
-    paths["inspect_plot"] = plot_styles([paths["style"]], lm, out / "inspect.png", force=force,
-                                        device=lm.device)
-    with atomic_path(out / "inspect.txt", force) as tmp:
-        tmp.write_text(format_table(rows) + "\n")
-    paths["inspect_table"] = out / "inspect.txt"
-    with atomic_path(out / "inspect.json", force) as tmp:
-        tmp.write_text(json.dumps(_finite(rows), indent=1) + "\n")
-    paths["inspect_json"] = out / "inspect.json"
-    if progress is not None:
-        progress("inspect", 1, 1)
-    lap("inspect")
-
-    # 6. summary
-    times["total"] = round(time.perf_counter() - t_start, 2)
-    rmse = report.get("reprojection_rmse_px", {})
-    summary = {
-        "tool": "stylespeaker.adapt.demo",
-        "checkpoint": {"name": lm.ref.name, "path": str(lm.checkpoint.path),
-                       "sha256": lm.checkpoint.sha256},
-        "device": str(lm.device),
-        "reference": {"video": str(clip.video), "seed": REFERENCE_SEED,
-                      "duration_s": float(reference_s), "frames": int(ref_seq.num_frames),
-                      "text": clip.text, "detection_rate": report.get("detection_rate"),
-                      "reprojection_rmse_px_median": rmse.get("median")
-                      if isinstance(rmse, dict) else None},
-        "speech": {"wav": str(wav), "seed": SPEECH_SEED, "voice": SPEECH_VOICE,
-                   "duration_s": round(speech_dur, 3), "text": speech_text},
-        "animation": {"frames": int(seq.num_frames), "fps": float(seq.fps),
-                      "alpha": float(seq.meta.get("alpha", 0.1)), "warnings": warnings},
-        "wall_s": times,
-        "outputs": {k: str(v) for k, v in paths.items()},
-    }
-    with atomic_path(out / "demo.json", force) as tmp:
-        tmp.write_text(json.dumps(_finite(summary), indent=1, default=_json_default) + "\n")
-    paths["summary"] = out / "demo.json"
-    return paths
+    im = load_model(checkpoint if checkpoint is not None else default_checkpoint(), device)
+    run = _Demo(im, out, force, progress)
+    run.examples(reference_s, speech_s)
+    style = run.reconstruct_and_extract()
+    run.animate(style, size, glb)
+    run.inspect()
+    run.summary(reference_s, time.perf_counter() - t_start)
+    return run.paths
 
 
 def _json_default(x: Any) -> Any:

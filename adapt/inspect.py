@@ -25,15 +25,16 @@ import numpy as np
 import torch
 
 from stylespeaker.adapt.animate import StyleLike, resolve_styles
-from stylespeaker.adapt.extract import CheckpointLike, LoadedModel, load_model, primitive_weights_of
+from stylespeaker.adapt.extract import load_model
 from stylespeaker.adapt.style_file import StyleFile, check_compatible
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path, check_output
+from stylespeaker.model.inference import CheckpointLike, InferenceModel
 
 
 def _checked(styles: StyleLike | Sequence[StyleLike],
-             lm: LoadedModel) -> list[tuple[StyleFile, str, list[str]]]:
-    ckpt = lm.checkpoint
+             im: InferenceModel) -> list[tuple[StyleFile, str, list[str]]]:
+    ckpt = im.checkpoint
     out = []
     for style, where in resolve_styles(styles):
         w = check_compatible(style, where, sha256=ckpt.sha256, style_dim=ckpt.config.style.d_s,
@@ -44,7 +45,7 @@ def _checked(styles: StyleLike | Sequence[StyleLike],
 
 
 def inspect_styles(styles: StyleLike | Sequence[StyleLike],
-                   checkpoint: CheckpointLike | LoadedModel, top: int = 3,
+                   checkpoint: CheckpointLike | InferenceModel, top: int = 3,
                    device: str | torch.device = "cpu") -> list[dict[str, Any]]:
     """One JSON-ready dict per style.
 
@@ -57,12 +58,12 @@ def inspect_styles(styles: StyleLike | Sequence[StyleLike],
     Raises:
         InputError: an unreadable or incompatible style, a bad checkpoint.
     """
-    lm = load_model(checkpoint, device)
-    ckpt = lm.checkpoint
+    im = load_model(checkpoint, device)
+    ckpt = im.checkpoint
     mu = ckpt.centres.double().cpu().numpy()
     rows = []
-    for style, where, warnings in _checked(styles, lm):
-        pi = primitive_weights_of(style.speaker_style, lm)
+    for style, where, warnings in _checked(styles, im):
+        pi = im.primitive_weights(style.speaker_style)
         order = np.argsort(-pi, kind="stable")[:top]
         dist = np.linalg.norm(mu - style.speaker_style[None], axis=1) if len(mu) else np.zeros(0)
         near = np.argsort(dist, kind="stable")[:top]
@@ -103,7 +104,8 @@ def _pca_2d(fit: np.ndarray, *others: np.ndarray) -> tuple[list[np.ndarray], np.
     return [(a - mean) @ axes.T for a in (fit, *others)], ratio
 
 
-def plot_styles(styles: StyleLike | Sequence[StyleLike], checkpoint: CheckpointLike | LoadedModel,
+def plot_styles(styles: StyleLike | Sequence[StyleLike],
+                checkpoint: CheckpointLike | InferenceModel,
                 out_png: str | os.PathLike[str], force: bool = False,
                 device: str | torch.device = "cpu") -> Path:
     """Write a PNG with a π heatmap and a PCA style map (see the module docstring), atomically.
@@ -116,11 +118,11 @@ def plot_styles(styles: StyleLike | Sequence[StyleLike], checkpoint: CheckpointL
     if out.suffix.lower() != ".png":
         raise InputError(out, "the plot is a PNG: use a .png output name")
     check_output(out, force)
-    lm = load_model(checkpoint, device)
-    ckpt = lm.checkpoint
-    checked = _checked(styles, lm)
+    im = load_model(checkpoint, device)
+    ckpt = im.checkpoint
+    checked = _checked(styles, im)
     names = [s.name for s, _, _ in checked]
-    pis = np.stack([primitive_weights_of(s.speaker_style, lm) for s, _, _ in checked])
+    pis = np.stack([im.primitive_weights(s.speaker_style) for s, _, _ in checked])
     S = np.stack([s.speaker_style for s, _, _ in checked])
     mu = ckpt.centres.double().cpu().numpy()
     if len(mu) >= 2:
@@ -135,7 +137,7 @@ def plot_styles(styles: StyleLike | Sequence[StyleLike], checkpoint: CheckpointL
 
     n, e = pis.shape
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, max(4.0, 0.45 * n + 2.5)))
-    im = ax1.imshow(pis, aspect="auto", cmap="viridis", vmin=0.0, vmax=max(float(pis.max()),
+    img = ax1.imshow(pis, aspect="auto", cmap="viridis", vmin=0.0, vmax=max(float(pis.max()),
                                                                             1e-6))
     ax1.set_xticks(range(e))
     ax1.set_yticks(range(n), labels=names)
@@ -146,7 +148,7 @@ def plot_styles(styles: StyleLike | Sequence[StyleLike], checkpoint: CheckpointL
             for j in range(e):
                 ax1.text(j, i, f"{pis[i, j]:.2f}", ha="center", va="center", fontsize=7,
                          color="w" if pis[i, j] < 0.6 * pis.max() else "k")
-    fig.colorbar(im, ax=ax1, fraction=0.046, pad=0.04)
+    fig.colorbar(img, ax=ax1, fraction=0.046, pad=0.04)
     if len(pm):
         ax2.scatter(pm[:, 0], pm[:, 1], c="0.6", s=22, label="training speakers (μ)")
         if len(pm) <= 60:
@@ -161,7 +163,7 @@ def plot_styles(styles: StyleLike | Sequence[StyleLike], checkpoint: CheckpointL
     ax2.set_ylabel(f"PC 2 ({100 * ratio[1]:.0f} %)")
     ax2.set_title("style map (PCA of training centres)")
     ax2.legend(fontsize=7, loc="best")
-    fig.suptitle(f"checkpoint {lm.ref.name} ({ckpt.sha256[:12]})", fontsize=9)
+    fig.suptitle(f"checkpoint {im.name} ({ckpt.sha256[:12]})", fontsize=9)
     fig.tight_layout()
     try:
         with atomic_path(out, force) as tmp:

@@ -17,7 +17,9 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from stylespeaker.common.device import resolve_device
 from stylespeaker.common.errors import InputError
+from stylespeaker.common.validate import check_alpha, check_fps
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -111,29 +113,9 @@ Force = Annotated[bool, typer.Option("--force", help="Overwrite existing outputs
 Device = Annotated[str, typer.Option("--device", help="auto | cpu | cuda (default auto).")]
 
 
-def check_fps(fps: float) -> None:
-    """Refuse frame rates outside (0, 1000] (NaN included)."""
-    if not 0 < fps <= 1000:
-        raise InputError("--fps", f"must be in (0, 1000], got {fps}")
-
-
 def _stage_progress(cb: Callable[[int, int], None] | None):
     """Adapt a ``cb(done, total)`` bar to the API's ``progress(stage, done, total)``."""
     return (lambda stage, done, total: cb(done, total)) if cb else None
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` → cuda when available, else cpu; refuses unknown names and absent CUDA."""
-    import torch
-
-    d = device.lower()
-    if d == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if d not in ("cpu", "cuda") and not d.startswith("cuda:"):
-        raise InputError("--device", f"unknown device {device!r} (use auto, cpu or cuda)")
-    if d.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device", "CUDA is not available on this machine")
-    return d
 
 
 @app.command(epilog="Example:\n\n  stylespeaker reconstruct talk.mp4 -o talk.npz "
@@ -218,12 +200,12 @@ def render(
         typer.echo(f"wrote {output}")
 
 
-def default_checkpoint() -> Path:
-    """The checkpoint shipped inside the package (``model/assets/default``); InputError naming
-    ``--checkpoint`` when none is shipped (``model.checkpoint.default_checkpoint``)."""
-    from stylespeaker.model.checkpoint import default_checkpoint as shipped
+def checkpoint_or_default(checkpoint: Path | None) -> Path:
+    """``--checkpoint``, else the one shipped inside the package (InputError naming
+    ``--checkpoint`` when none is shipped)."""
+    from stylespeaker.model.checkpoint import default_checkpoint
 
-    return shipped()
+    return checkpoint if checkpoint is not None else default_checkpoint()
 
 
 CheckpointOpt = Annotated[Path | None, typer.Option(
@@ -353,23 +335,21 @@ def evaluate(
     import json
 
     from stylespeaker.common.fileio import check_output
-    from stylespeaker.model.checkpoint import load_checkpoint
     from stylespeaker.model.datasets import open_dataset
     from stylespeaker.model.evaluate import evaluate as run_eval
     from stylespeaker.model.evaluate import metrics_table_markdown, write_metrics
+    from stylespeaker.model.inference import InferenceModel
 
     if split not in ("test-a", "test-b", "val"):
         raise InputError("--split", f"unknown split {split!r} (use test-a, test-b or val)")
     if output is not None:
         check_output(output, force)
-    ckpt_path = checkpoint if checkpoint is not None else default_checkpoint()
-    ckpt = load_checkpoint(ckpt_path)
+    im = InferenceModel.load(checkpoint_or_default(checkpoint), resolve_device(device))
     index = open_dataset(data_dir, dataset=dataset)
-    dev = resolve_device(device)
+    ckpt = im.checkpoint
     with _progress(quiet, f"evaluating {split}") as cb:
-        result = run_eval(ckpt.build_model(dev), index, split, device=dev,
-                          progress=_stage_progress(cb), checkpoint=str(ckpt.path),
-                          speakers=list(ckpt.speakers))
+        result = run_eval(im, index, split, progress=_stage_progress(cb),
+                          checkpoint=str(ckpt.path), speakers=list(ckpt.speakers))
     if output is not None:
         write_metrics(result, output, force=force)
     if json_out:
@@ -411,14 +391,14 @@ def extract_style_cmd(
     from stylespeaker.adapt.extract import extract_style, extract_styles_batch, load_model
     from stylespeaker.common.fileio import check_output
 
-    ckpt = checkpoint if checkpoint is not None else default_checkpoint()
+    ckpt = checkpoint_or_default(checkpoint)
     dev = resolve_device(device)
     if batch is not None:
         if inputs:
             raise InputError(batch, "give either --batch FOLDER or input files, not both")
-        lm = load_model(ckpt, dev)
+        im = load_model(ckpt, dev)
         with _progress(quiet, "extracting styles") as cb:
-            result = extract_styles_batch(batch, output, lm, device=dev, force=force,
+            result = extract_styles_batch(batch, output, im, force=force,
                                           progress=_stage_progress(cb))
         if not quiet:
             typer.echo(f"wrote {len(result.written)} styles into {output}")
@@ -427,10 +407,9 @@ def extract_style_cmd(
     if not inputs:
         raise InputError("INPUT", "give at least one video or .npz (or --batch FOLDER)")
     check_output(output, force)
-    lm = load_model(ckpt, dev)
+    im = load_model(ckpt, dev)
     with _progress(quiet, "extracting style") as cb:
-        style = extract_style(list(inputs), lm, name=name, device=dev,
-                              progress=_stage_progress(cb))
+        style = extract_style(list(inputs), im, name=name, progress=_stage_progress(cb))
     style.save(output, force=force)
     if not quiet:
         typer.echo(f"wrote {output} ({style.frames} reference frames)")
@@ -452,8 +431,8 @@ def animate(
                                             "(default: from the suffix).")] = None,
     weights: Annotated[str | None, typer.Option("--weights", help="Mixing weights, e.g. "
                                                 "0.7,0.3.")] = None,
-    alpha: Annotated[float, typer.Option("--alpha", help="α of eq. 2 (audio condition "
-                                         "strength).")] = 0.1,
+    alpha: Annotated[float | None, typer.Option("--alpha", help="α of eq. 2 (audio condition "
+                                                "strength; default: the checkpoint's).")] = None,
     fps: Annotated[float | None, typer.Option("--fps", help="Output frame rate (default: "
                                               "the model's).")] = None,
     batch: Annotated[Path | None, typer.Option("--batch", help="A folder of audio "
@@ -485,9 +464,9 @@ def animate(
                              f"{weights!r}") from None
         if len(w) != len(style):
             raise InputError("--weights", f"{len(w)} weights for {len(style)} styles")
-    if not (alpha == alpha) or abs(alpha) > 10:
-        raise InputError("--alpha", f"must be a number in [-10, 10], got {alpha}")
-    ckpt = checkpoint if checkpoint is not None else default_checkpoint()
+    if alpha is not None:
+        check_alpha(alpha)
+    ckpt = checkpoint_or_default(checkpoint)
     dev = resolve_device(device)
     if batch is not None:
         if audio is not None:
@@ -496,11 +475,10 @@ def animate(
             raise typer.BadParameter("--batch needs --format", param_hint="--format")
         if fmt.lower() not in FORMATS:
             raise typer.BadParameter(f"unknown format {fmt!r}", param_hint="--format")
-        lm = load_model(ckpt, dev)
+        im = load_model(ckpt, dev, alpha=alpha)
         with _progress(quiet, "animating") as cb:
-            result = animate_batch(batch, list(style), output, fmt, lm, weights=w, alpha=alpha,
-                                   fps=fps, device=dev, force=force,
-                                   progress=_stage_progress(cb))
+            result = animate_batch(batch, list(style), output, fmt, im, weights=w, fps=fps,
+                                   force=force, progress=_stage_progress(cb))
         if not quiet:
             typer.echo(f"wrote {len(result.written)} animations into {output}")
         _report_batch(result)
@@ -512,9 +490,9 @@ def animate(
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--format") from None
     check_output(output, force)
-    lm = load_model(ckpt, dev)
+    im = load_model(ckpt, dev, alpha=alpha)
     with _progress(quiet, "animating") as cb:
-        seq = run_animate(audio, list(style), lm, weights=w, alpha=alpha, fps=fps, device=dev,
+        seq = run_animate(audio, list(style), im, weights=w, fps=fps,
                           progress=_stage_progress(cb),
                           on_warning=lambda m: typer.echo(f"warning: {m}", err=True))
     export(seq, output, fmt, audio=audio, force=force)
@@ -546,11 +524,11 @@ def inspect(
 
     if plot is not None:
         check_output(plot, force)
-    ckpt = checkpoint if checkpoint is not None else default_checkpoint()
-    lm = load_model(ckpt, resolve_device(device))
-    rows = inspect_styles(list(styles), lm)
+    ckpt = checkpoint_or_default(checkpoint)
+    im = load_model(ckpt, resolve_device(device))
+    rows = inspect_styles(list(styles), im)
     if plot is not None:
-        plot_styles(list(styles), lm, plot, force=force)
+        plot_styles(list(styles), im, plot, force=force)
     if json_out:
         typer.echo(json.dumps(rows))
     elif not quiet:

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -382,11 +381,6 @@ def load_optimizer_tensors(opt: torch.optim.Optimizer, tensors: Mapping[str, Ten
         state.setdefault(int(idx), {})[key] = t.clone()
     sd["state"] = state
     opt.load_state_dict(sd)
-
-
-def is_finite_number(x: Any) -> bool:
-    """True for an int/float that is finite (JSON metrics)."""
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
 __all__ = ["CONFIG", "METRICS", "STATE", "STATE_JSON", "WEIGHTS", "Checkpoint",

@@ -160,13 +160,36 @@ class MeshConfig:
 
 
 @dataclass
+class InferenceConfig:
+    """How a checkpoint is run on inputs of any length (the defaults of
+    :class:`~stylespeaker.model.inference.InferenceSettings`; α is ``style.alpha``).
+
+    Stored with the checkpoint so that evaluation, animation and every other caller run the
+    network the same way; checkpoints written before this section existed get these defaults.
+
+    Attributes:
+        window_s: audio longer than this (seconds) is generated in windows of this length:
+            the decoder attends over the whole window, so work and memory grow with it.
+        overlap_s: consecutive windows share this many seconds, cross-faded linearly.
+        reference_frames: the longest style reference fed to the speaker style extractor at
+            once (frames); longer references are cut into windows whose S_r are averaged.
+    """
+
+    window_s: float = 20.0
+    overlap_s: float = 2.0
+    reference_frames: int = 1800
+
+
+@dataclass
 class ModelConfig:
-    """The whole network: ``audio``, ``decoder``, ``style``, ``mesh`` sections."""
+    """The whole network: ``audio``, ``decoder``, ``style``, ``mesh`` sections, and how it is
+    run at inference (``inference``)."""
 
     audio: AudioEncoderConfig = field(default_factory=AudioEncoderConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     style: StyleConfig = field(default_factory=StyleConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready nested dict of every field (round-trips through :meth:`from_dict`)."""
@@ -189,7 +212,7 @@ class ModelConfig:
 
     def validate(self, source: str = "<model config>") -> None:
         """Check values that types cannot express. Raises :class:`ConfigError`."""
-        a, d, s, m = self.audio, self.decoder, self.style, self.mesh
+        a, d, s, m, inf = self.audio, self.decoder, self.style, self.mesh, self.inference
         checks = [
             (a.kind in AUDIO_KINDS, f"audio.kind must be one of {', '.join(AUDIO_KINDS)}, "
                                     f"not {a.kind!r}"),
@@ -221,6 +244,10 @@ class ModelConfig:
             (s.num_speakers >= 0, "style.num_speakers must be >= 0"),
             (m.num_vertices >= 1 and m.fps > 0 and m.motion_scale > 0,
              "mesh.num_vertices >= 1, mesh.fps > 0 and mesh.motion_scale > 0"),
+            (inf.window_s > 0 and 0 <= inf.overlap_s < inf.window_s
+             and inf.reference_frames >= 1,
+             "inference.window_s > 0, 0 <= inference.overlap_s < inference.window_s and "
+             "inference.reference_frames >= 1"),
         ]
         for ok, problem in checks:
             if not ok:

@@ -15,8 +15,11 @@ Reference protocol (ARCHITECTURE.md, "Evaluation protocol"):
   A speaker with a single Test-B sentence contributes nothing.
 
 ``references`` (subject → sequence id) overrides the choice per speaker; a reference is never
-scored. The model generates autoregressively (KV cache) from the sentence's audio, the
-speaker's template and the reference's motion, for exactly the ground truth's frame count.
+scored. A StyleSpeaker is run through the one inference path
+(:class:`~.inference.InferenceModel`, the same as ``animate``): S_r from the reference's
+motion, then the motion from the sentence's audio for exactly the ground truth's frame count,
+with the checkpoint's α and windows. The shipped decoder is non-autoregressive
+(``decoder.feedback = "none"``): all frames are decoded in one causal pass.
 
 Result (a JSON-ready dict, keys exactly as the contract)::
 
@@ -41,11 +44,11 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from stylespeaker.common.device import resolve_device
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path
 
 from .datasets import DatasetIndex, Sample, SequenceInfo
+from .inference import InferenceModel
 from .metrics import METRIC_KEYS, SequenceMetrics, pool, sequence_metrics
 from .network import StyleSpeaker
 
@@ -160,29 +163,37 @@ class MeanMotionPredictor:
 
 
 class ModelPredictor:
-    """A :class:`StyleSpeaker` as a predictor: KV-cached autoregressive generation.
+    """A StyleSpeaker as a predictor, through the one inference path
+    (:class:`~.inference.InferenceModel`: S_r from the reference, then
+    :meth:`~.inference.InferenceModel.generate_motion`), so evaluation scores exactly what
+    ``animate`` produces for the same checkpoint, audio and style.
 
     Args:
-        model: the network (moved to ``device``; evaluated in ``eval`` mode, its training
-            flag restored afterwards by :func:`evaluate`).
-        device: ``"auto"`` (CUDA if available), ``"cpu"``, ``"cuda"`` or a torch device.
-        alpha: α of eq. 2 (default: the model config's).
+        model: an :class:`~.inference.InferenceModel` (its device and settings are used), or
+            a bare :class:`StyleSpeaker` (moved to ``device``, settings from its config; its
+            training flag is restored afterwards by :func:`evaluate`).
+        device: for a bare network: ``"auto"``, ``"cpu"``, ``"cuda"`` or a torch device.
+        alpha: α of eq. 2 (default: the model's settings, i.e. the checkpoint's).
         name: label in results.
         speakers: the checkpoint's training speakers in one-hot order; the one-hot baseline
             (``style.source = "onehot"``) animates a seen speaker with its own embedding and
             an unseen one with the mean training speaker (ignoring the reference).
     """
 
-    def __init__(self, model: StyleSpeaker, device: str | torch.device = "cpu",
+    def __init__(self, model: StyleSpeaker | InferenceModel, device: str | torch.device = "cpu",
                  alpha: float | None = None, name: str = "stylespeaker",
                  speakers: list[str] | None = None) -> None:
-        self.model = model
+        im = model if isinstance(model, InferenceModel) else InferenceModel(model, device)
+        self.inference = im.with_settings(alpha=alpha)
+        self.model = self.inference.network
+        self.device = self.inference.device
         self.speakers = list(speakers or [])
-        self.device = resolve_device(device)
-        self.alpha = alpha
         self.name = name
-        self.sample_rate: int | None = model.config.audio.sample_rate
-        self.model.to(self.device)
+        self.sample_rate: int | None = self.inference.sample_rate
+
+    @property
+    def alpha(self) -> float:
+        return self.inference.settings.alpha
 
     def check(self, index: DatasetIndex) -> None:
         """The model must match the dataset's vertex count and frame rate.
@@ -199,19 +210,15 @@ class ModelPredictor:
                                          f"{index.fps:g} fps")
 
     def predict(self, inp: PredictionInput) -> NDArray[np.float32]:
-        dtype = next(self.model.parameters()).dtype
-        dev = self.device
-
-        def t(a: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(a, dtype=dtype, device=dev)[None]
-
-        sid = self.speakers.index(inp.subject) if inp.subject in self.speakers else -1
-        out = self.model.generate(
-            t(inp.audio), t(inp.template), t(inp.reference_motion),
-            speaker_ids=torch.tensor([sid], device=dev), num_frames=inp.num_frames,
-            frame_lengths=torch.tensor([inp.num_frames], device=dev),
-            alpha=self.alpha, use_cache=True)
-        return out.vertices[0].float().cpu().numpy()
+        im = self.inference
+        if self.model.speaker_extractor is None:     # one-hot baseline: S_r by speaker id
+            sid = self.speakers.index(inp.subject) if inp.subject in self.speakers else -1
+            motion = im.generate_motion(inp.audio, None, speaker_id=sid,
+                                        num_frames=inp.num_frames)
+        else:
+            motion = im.generate_motion(inp.audio, im.speaker_style(inp.reference_motion),
+                                        num_frames=inp.num_frames)
+        return inp.template[None] + motion
 
 
 # ─────────────────────────────────────── regions ───────────────────────────────────────
@@ -312,7 +319,8 @@ def evaluation_plan(index: DatasetIndex, split: str,
     return plan
 
 
-def evaluate(model: StyleSpeaker | Predictor, index: DatasetIndex, split: str = "test-a", *,
+def evaluate(model: StyleSpeaker | InferenceModel | Predictor, index: DatasetIndex,
+             split: str = "test-a", *,
              lip_region: ArrayLike | None = None, upper_face_region: ArrayLike | None = None,
              face_region: ArrayLike | None = None, device: str | torch.device = "cpu",
              progress: Progress | None = None, checkpoint: str | None = None,
@@ -322,8 +330,8 @@ def evaluate(model: StyleSpeaker | Predictor, index: DatasetIndex, split: str = 
     """Score a model or a baseline on one split with the reference protocol.
 
     Args:
-        model: a :class:`StyleSpeaker` (wrapped in :class:`ModelPredictor`) or any
-            :class:`Predictor`.
+        model: an :class:`~.inference.InferenceModel` or a :class:`StyleSpeaker` (wrapped in
+            :class:`ModelPredictor`), or any :class:`Predictor`.
         index: the dataset (:func:`~.datasets.open_dataset`).
         split: ``test-a`` (seen speakers), ``test-b`` (unseen) or ``val`` (Test-A protocol).
         lip_region, upper_face_region: vertex indices for LVE and FDD; both None = the default
@@ -344,7 +352,7 @@ def evaluate(model: StyleSpeaker | Predictor, index: DatasetIndex, split: str = 
             regions missing for a non-default face model.
         ValueError: a prediction of the wrong shape or with non-finite values.
     """
-    if isinstance(model, StyleSpeaker):
+    if isinstance(model, (StyleSpeaker, InferenceModel)):
         predictor: Predictor = ModelPredictor(model, device, alpha=alpha, speakers=speakers)
     elif isinstance(model, Predictor):
         predictor = model

@@ -13,16 +13,12 @@ import pytest
 import soundfile as sf
 import torch
 
-from stylespeaker.adapt.animate import animate, animate_batch, windows
-from stylespeaker.adapt.extract import (
-    extract_style,
-    extract_styles_batch,
-    load_model,
-    speaker_style_of,
-)
+from stylespeaker.adapt.animate import animate, animate_batch
+from stylespeaker.adapt.extract import extract_style, extract_styles_batch, load_model
 from stylespeaker.adapt.inspect import format_table, inspect_styles, plot_styles
 from stylespeaker.adapt.style_file import CheckpointRef, load_style
 from stylespeaker.common.errors import InputError
+from stylespeaker.model.inference import reference_windows, windows
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence, load_mesh_sequence
 
 SPEECH = "sense_and_sensibility_01_austen_64kb-0870.wav"
@@ -33,7 +29,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory, small_corpus, tiny_run):
-    """(corpus dir, checkpoint dir, LoadedModel, two .npz references of speaker U01)."""
+    """(corpus dir, checkpoint dir, InferenceModel, two .npz references of speaker U01)."""
     from stylespeaker.model.corpus.layout import read_templates
 
     torch.set_num_threads(1)
@@ -80,16 +76,16 @@ def test_extract_from_meshsequence(world, style, tmp_path):
     assert style.checkpoint.sha256 == lm.checkpoint.sha256
     assert style.checkpoint.style_dim == 8 and style.checkpoint.primitives == 4
     np.testing.assert_allclose(style.template, seq.template, atol=1e-6)
-    np.testing.assert_allclose(style.speaker_style, speaker_style_of(seq.motion, lm), atol=1e-6)
+    np.testing.assert_allclose(style.speaker_style, lm.speaker_style(seq.motion), atol=1e-6)
     s = torch.as_tensor(style.speaker_style, dtype=torch.float32)[None]
     np.testing.assert_allclose(style.primitive_weights,
-                               lm.model.primitive_weights(s)[0].detach().numpy(), atol=1e-5)
+                               lm.network.primitive_weights(s)[0].detach().numpy(), atol=1e-5)
     assert style.sources[0].frames == seq.num_frames == style.sources[0].valid_frames
     out = style.save(tmp_path / "s.json")
     back = load_style(out)
     np.testing.assert_allclose(back.speaker_style, style.speaker_style)
     assert back.sources == style.sources and back.checkpoint == style.checkpoint
-    # a path to a checkpoint works as well as a LoadedModel; in-memory sequences too
+    # a path to a checkpoint works as well as an InferenceModel; in-memory sequences too
     again = extract_style([seq], ckpt, device="cpu")
     np.testing.assert_allclose(again.speaker_style, style.speaker_style, atol=1e-6)
 
@@ -113,7 +109,7 @@ def test_extract_valid_frames_and_resampling(world):
     valid = np.ones(seq.num_frames, bool)
     valid[5:15] = False
     st = extract_style([seq.replace(valid=valid)], lm)
-    np.testing.assert_allclose(st.speaker_style, speaker_style_of(seq.motion[valid], lm),
+    np.testing.assert_allclose(st.speaker_style, lm.speaker_style(seq.motion[valid]),
                                atol=1e-6)
     assert st.sources[0].valid_frames == valid.sum()
     st25 = extract_style([seq.resample(25.0)], lm)   # resampled back to 30 fps
@@ -123,9 +119,25 @@ def test_extract_valid_frames_and_resampling(world):
 def test_extract_windows_long_reference(world):
     lm, refs = world[2], world[3]
     motion = load_mesh_sequence(refs[0]).motion
-    whole = speaker_style_of(motion, lm, window=10_000)
-    parts = speaker_style_of(motion, lm, window=20)
-    assert np.isfinite(parts).all() and parts.shape == whole.shape
+    T = motion.shape[0]
+    assert T > 50
+
+    def net(m: np.ndarray) -> np.ndarray:   # the extractor on one window, directly
+        x = torch.as_tensor(m, dtype=torch.float32)[None]
+        with torch.no_grad():
+            return lm.network.speaker_style(x)[0].double().numpy()
+
+    whole = lm.with_settings(reference_frames=10_000).speaker_style(motion)
+    np.testing.assert_allclose(whole, net(motion), atol=1e-6)     # one window = one pass
+    spans = reference_windows(T, 20)
+    assert spans[0] == (0, 20) and spans[-1][1] == T
+    assert all(b - a >= 10 for a, b in spans)                    # short tail merged
+    want = sum((b - a) * net(motion[a:b]) for a, b in spans) / T  # frame-weighted mean
+    parts = lm.with_settings(reference_frames=20).speaker_style(motion)
+    np.testing.assert_allclose(parts, want, atol=1e-6)
+    assert not np.allclose(parts, whole, atol=1e-4)   # the windows really cut the motion
+    assert reference_windows(45, 20) == [(0, 20), (20, 45)]      # tail 5 < 10 → merged
+    assert reference_windows(50, 20) == [(0, 20), (20, 40), (40, 50)]
 
 
 def test_extract_errors(world, tmp_path):
@@ -216,14 +228,42 @@ def test_animate_weights_blend(world, style, tmp_path):
         animate(wav, [style, other], lm, weights=[1])
 
 
-def test_animate_silence_and_too_short(world, style, tmp_path):
+def test_animate_too_short(world, style, tmp_path):
     lm = world[2]
-    seq = animate(_wav(tmp_path / "s.wav", 1.0, "silence"), [style], lm)
-    assert seq.num_frames == 30 and np.isfinite(seq.vertices).all()
-    motion = seq.motion
-    assert np.abs(np.diff(motion, axis=0)).max() <= np.abs(motion).max() + 1e-9
     with pytest.raises(InputError, match=r"audio too short \(\d+\.\d ms < one frame"):
         animate(_wav(tmp_path / "short.wav", 0.01), [style], lm)
+
+
+@pytest.mark.real
+def test_animate_silence_is_a_still_face(real_dir, tmp_path):
+    """Digital silence gives an almost still face (a small steady offset from the template),
+    speech does not: measured with the shipped checkpoint (the one-epoch test model has not
+    learnt to move yet), style from a real reference's zero style vector."""
+    from stylespeaker.adapt.style_file import CheckpointRef, StyleFile
+    from stylespeaker.model.checkpoint import shipped_checkpoint_dir
+
+    im = load_model(shipped_checkpoint_dir(), "cpu")
+    c = im.checkpoint
+    st = StyleFile(name="zero", checkpoint=CheckpointRef("default", c.sha256, c.config.style.d_s,
+                                                         c.config.style.primitives),
+                   speaker_style=np.zeros(c.config.style.d_s),
+                   primitive_weights=im.primitive_weights(np.zeros(c.config.style.d_s)),
+                   template=c.centres.new_zeros(c.num_vertices, 3).numpy())
+    sil = animate(_wav(tmp_path / "s.wav", 2.0, "silence"), [st], im)
+    speech = animate(real_dir / "speech" / SPEECH, [st], im)
+    assert sil.num_frames == 60 and np.isfinite(sil.vertices).all()
+
+    def spread_mm(seq: MeshSequence) -> float:     # the most any vertex moves (temporal std)
+        return 1000 * float(seq.motion.std(axis=0).max())
+
+    def lip_range_mm(seq: MeshSequence) -> float:  # inner-lip gap: 13 upper, 14 lower centre
+        gap = seq.vertices[:, 13, 1] - seq.vertices[:, 14, 1]
+        return 1000 * float(gap.max() - gap.min())
+
+    assert spread_mm(sil) < 0.5 and lip_range_mm(sil) < 2.0         # measured 0.14, 0.98
+    assert spread_mm(speech) > 5 * spread_mm(sil)                     # measured 2.8 mm
+    assert lip_range_mm(speech) > 4.0                                 # measured 8.6 mm
+    assert 1000 * np.abs(sil.motion.mean(axis=0)).max() < 2.0         # a small offset
 
 
 def test_animate_long_audio_windows(world, style, tmp_path):

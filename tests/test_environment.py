@@ -81,6 +81,7 @@ def test_package_imports_do_not_pull_in_higher_layers():
 
 
 @pytest.mark.parametrize("layer,forbidden", [
+    ("common", ("reconstruction", "model", "adapt", "cli")),
     ("reconstruction", ("model", "adapt", "cli")),
     ("model", ("adapt", "cli")),
     ("adapt", ("cli",)),

@@ -287,13 +287,3 @@ def test_read_region(tmp_path: Path) -> None:
             E.read_region(p, 5)
     with pytest.raises(InputError, match="cannot read"):
         E.read_region(tmp_path / "missing.txt")
-
-
-def test_resolve_device() -> None:
-    assert E.resolve_device("cpu") == torch.device("cpu")
-    assert E.resolve_device("auto").type in ("cpu", "cuda")
-    if not torch.cuda.is_available():
-        with pytest.raises(InputError, match="CUDA"):
-            E.resolve_device("cuda")
-    with pytest.raises(InputError, match="unknown device"):
-        E.resolve_device("tpu9")

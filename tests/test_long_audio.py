@@ -34,9 +34,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stylespeaker.adapt.animate import OVERLAP_S, WINDOW_S, animate, windows
+from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
 from stylespeaker.model.checkpoint import shipped_checkpoint_dir
+from stylespeaker.model.inference import windows
 from stylespeaker.reconstruction.audio import Audio, load_audio
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 
@@ -46,11 +47,9 @@ SPEECH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 
-
-
 @pytest.fixture(scope="module")
 def model_and_style(request, small_corpus):
-    """(LoadedModel, StyleFile): the shipped checkpoint if any, else the tiny fixture one;
+    """(InferenceModel, StyleFile): the shipped checkpoint if any, else the tiny fixture one;
     style from speaker U01's first corpus sentence."""
     from stylespeaker.model.corpus.layout import read_templates
 
@@ -98,13 +97,13 @@ def test_ten_minutes_bounded_and_seamless(model_and_style, monkeypatch):
     audio = long_speech(SECONDS, sr)
 
     calls: list[tuple[int, int]] = []
-    generate = lm.model.generate
+    generate = lm.network.generate
 
     def spy(audio_t, *args, **kwargs):
         calls.append((int(kwargs["num_frames"]), int(audio_t.shape[1])))
         return generate(audio_t, *args, **kwargs)
 
-    monkeypatch.setattr(lm.model, "generate", spy)
+    monkeypatch.setattr(lm.network, "generate", spy)
     seq = animate(audio, [style], lm, on_warning=lambda _m: None)
     monkeypatch.undo()
 
@@ -114,7 +113,8 @@ def test_ten_minutes_bounded_and_seamless(model_and_style, monkeypatch):
     assert np.isfinite(seq.vertices).all()
 
     # (b) one generate call per window, none longer than a window
-    W, ov = int(round(WINDOW_S * fps)), int(round(OVERLAP_S * fps))
+    W = int(round(lm.settings.window_s * fps))
+    ov = int(round(lm.settings.overlap_s * fps))
     spans = windows(T, W, ov)
     assert len(spans) > 20
     assert [c[0] for c in calls] == [b - a for a, b in spans]
