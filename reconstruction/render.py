@@ -317,6 +317,235 @@ def _take(table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return table.index_select(0, idx)
 
 
+def _no_fragments(attributes: torch.Tensor | None, device: torch.device,
+                  dtype: torch.dtype) -> Fragments:
+    """Fragments of an image where nothing is drawn (attributes (0, C) when requested)."""
+    empty = torch.zeros(0, dtype=torch.long, device=device)
+    return Fragments(empty, empty, empty, None if attributes is None else
+                     torch.zeros(0, attributes.shape[-1], dtype=dtype, device=device))
+
+
+def _triangle_setup(xy: torch.Tensor, flat: torch.Tensor, F: int, cull_backfaces: bool,
+                    valid: torch.Tensor | None
+                    ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
+    """Screen-space set-up of every triangle of every frame.
+
+    Args:
+        xy: (T, V, 2) pixel coordinates; flat: (3F,) the faces' vertex ids, row after row.
+        F: number of triangles; cull_backfaces, valid: see :func:`rasterize`.
+    Returns:
+        tri (T, F, 3, 2) vertex pixels; ok (T, F) bool, the triangles to draw; and the
+        barycentric planes (a1, c1, d1, a2, c2, d2), each (T, F): b1 = a1 x + c1 y + d1,
+        b2 likewise, b0 = 1 - b1 - b2 (zero where not ``ok``).
+    """
+    T = xy.shape[0]
+    tri = xy.index_select(1, flat).reshape(T, F, 3, 2)
+    x0, y0 = tri[..., 0, 0], tri[..., 0, 1]
+    x1, y1 = tri[..., 1, 0], tri[..., 1, 1]
+    x2, y2 = tri[..., 2, 0], tri[..., 2, 1]
+    # signed doubled area; on screen y points down, so world-CCW (front) triangles are < 0
+    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    ok = torch.isfinite(area) & (area.abs() > 1e-12)
+    if cull_backfaces:
+        ok &= area < 0
+    if valid is not None:
+        ok &= valid.index_select(1, flat).reshape(T, F, 3).all(-1)
+    inv_area = 1.0 / torch.where(ok, area, torch.ones_like(area))
+    a1, c1 = (y2 - y0) * inv_area, -(x2 - x0) * inv_area
+    a2, c2 = -(y1 - y0) * inv_area, (x1 - x0) * inv_area
+    d1 = -(a1 * x0 + c1 * y0)
+    d2 = -(a2 * x0 + c2 * y0)
+    return tri, ok, (a1, c1, d1, a2, c2, d2)
+
+
+def _key_bits(F: int, dtype: torch.dtype) -> tuple[int, int]:
+    """Bits of the z-buffer key: ``fbits`` for the triangle id, ``qbits`` for the depth
+    (as many as the dtype resolves, within the 63 bits of a non-negative int64)."""
+    fbits = max(1, int(F - 1).bit_length())
+    qbits = min(52 if dtype == torch.float64 else 24, 62 - fbits)
+    return fbits, qbits
+
+
+def _channel_planes(zkey: torch.Tensor, attributes: torch.Tensor | None,
+                    inv_z: torch.Tensor | None, flat: torch.Tensor,
+                    bary: tuple[torch.Tensor, ...], qbits: int
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Screen-space planes of the channels interpolated per pixel: depth first (normalised
+    per frame to [0, 2^qbits] so it quantises straight into the key), then ``1 / z`` and
+    ``attr / z`` under perspective (affine in screen space), or the attributes.
+
+    Args:
+        zkey: (T, V); attributes: (T, V, C) or (V, C) or None; inv_z: (T, V) or None;
+        flat: (3F,) the faces' vertex ids; bary: the planes of :func:`_triangle_setup`.
+    Returns:
+        slope_x, slope_y, offset, each (T, F, C'): channel = slope_x x + slope_y y + offset.
+    """
+    T, V = zkey.shape
+    a1, c1, d1, a2, c2, d2 = bary
+    zmin = zkey.amin(1, keepdim=True)
+    zscale = float(2 ** qbits) / (zkey.amax(1, keepdim=True) - zmin).clamp_min(1e-30)
+    chans = [((zkey - zmin) * zscale).unsqueeze(-1)]
+    if attributes is not None:
+        att = attributes.to(a1.dtype).expand(T, V, attributes.shape[-1])
+        if inv_z is not None:  # attr / z and 1 / z are affine in screen space
+            chans += [inv_z.unsqueeze(-1), att * inv_z.unsqueeze(-1)]
+        else:
+            chans.append(att)
+    vals = torch.cat(chans, -1).index_select(1, flat).reshape(T, a1.shape[1], 3, -1)
+    D1, D2 = vals[:, :, 1] - vals[:, :, 0], vals[:, :, 2] - vals[:, :, 0]
+    slope_x = a1.unsqueeze(-1) * D1 + a2.unsqueeze(-1) * D2
+    slope_y = c1.unsqueeze(-1) * D1 + c2.unsqueeze(-1) * D2
+    offset = vals[:, :, 0] + d1.unsqueeze(-1) * D1 + d2.unsqueeze(-1) * D2
+    return slope_x, slope_y, offset
+
+
+@dataclass
+class _Spans:
+    """Scanline spans, one per (triangle, pixel row) whose row centre the triangle reaches.
+
+    Attributes:
+        tri: (S,) int64 global triangle id ``t * F + f``.
+        row: (S,) the pixel row (integral, in the float dtype).
+        yc: (S,) its centre, ``row + 0.5``.
+        table: (S, 7 + 3C') the triangle's set-up: barycentric planes (a1, c1, d1, a2, c2, d2),
+            its first row, then the channel planes slope_x, slope_y, offset (C' each).
+    """
+
+    tri: torch.Tensor
+    row: torch.Tensor
+    yc: torch.Tensor
+    table: torch.Tensor
+
+
+def _row_spans(tri: torch.Tensor, ok: torch.Tensor, bary: tuple[torch.Tensor, ...],
+               planes: tuple[torch.Tensor, ...], height: int) -> _Spans | None:
+    """Enumerate the pixel rows each drawable triangle covers (None when there are none).
+
+    Args:
+        tri, ok, bary: from :func:`_triangle_setup`; planes: from :func:`_channel_planes`.
+    """
+    T, F = ok.shape
+    ys = tri[..., 1]
+    # rows whose pixel centre lies within the triangle's vertical extent
+    r0 = torch.ceil(ys.amin(-1) - 0.5).clamp(0, height)
+    r1 = torch.floor(ys.amax(-1) - 0.5).clamp(-1, height - 1)
+    ok = ok & torch.isfinite(r0 + r1)
+    nrows = torch.where(ok, r1 - r0 + 1, torch.zeros_like(r0)).clamp_min(0).reshape(-1).long()
+    tid = torch.nonzero(nrows).squeeze(1)  # global triangle ids t * F + f with rows
+    nrows = _take(nrows, tid)
+    n_spans = int(nrows.sum()) if tid.numel() else 0
+    if n_spans == 0:
+        return None
+    tri_tab = torch.cat([torch.stack([*bary, r0], -1), *planes], -1).reshape(T * F, -1)
+    tri_tab = _take(tri_tab, tid)
+    dev = tri_tab.device
+    owner = torch.repeat_interleave(torch.arange(tid.numel(), device=dev), nrows)
+    first = torch.cumsum(nrows, 0) - nrows
+    row_local = torch.arange(n_spans, device=dev) - _take(first, owner)
+    k = _take(tri_tab, owner)  # (S, 7 + 3C')
+    row = k[:, 6] + row_local.to(bary[0].dtype)
+    return _Spans(tri=_take(tid, owner), row=row, yc=row + 0.5, table=k)
+
+
+def _span_columns(spans: _Spans, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first column (S,) and the number of covered columns (S,) int64 of every span.
+
+    Solves A x + E >= -eps on each of the three edges (barycentric b_i = A_i x + E_i on the
+    span's row); eps: pixel centres on a shared edge go to both triangles rather than
+    neither, and the z-test picks one.
+    """
+    k, yc = spans.table, spans.yc
+    A1, E1 = k[:, 0], k[:, 1] * yc + k[:, 2]
+    A2, E2 = k[:, 3], k[:, 4] * yc + k[:, 5]
+    A0, E0 = -(A1 + A2), 1.0 - E1 - E2
+    eps = 1e-6
+    inf = torch.tensor(float("inf"), device=k.device, dtype=k.dtype)
+    lo = torch.full_like(A1, -float("inf"))
+    hi = torch.full_like(A1, float("inf"))
+    feasible = torch.ones_like(A1, dtype=torch.bool)
+    for A, E in ((A0, E0), (A1, E1), (A2, E2)):
+        bound = (-eps - E) / torch.where(A == 0, torch.ones_like(A), A)
+        lo = torch.maximum(lo, torch.where(A > 0, bound, -inf))
+        hi = torch.minimum(hi, torch.where(A < 0, bound, inf))
+        feasible &= (A != 0) | (E >= -eps)
+    col_lo = torch.ceil(lo - 0.5).clamp(0, width)
+    col_hi = torch.floor(hi - 0.5).clamp(-1, width - 1)
+    ncols = torch.where(feasible, col_hi - col_lo + 1, torch.zeros_like(col_lo))
+    return col_lo, ncols.clamp_min(0).long()
+
+
+@dataclass
+class _Candidates:
+    """Every (span, column) pixel: N candidates competing in the z-buffer.
+
+    Attributes:
+        pixel: (N,) int64 flat index into (T, H, W); cx: (N,) column centre x.
+        face: (N,) int64 triangle id 0..F-1; owner: (N,) index of the candidate's span.
+        frame: (S',) int64 frame of each span with pixels.
+        slope: (S', C') channel change per pixel along x; start: (S', C') value at x = 0.
+    """
+
+    pixel: torch.Tensor
+    cx: torch.Tensor
+    face: torch.Tensor
+    owner: torch.Tensor
+    frame: torch.Tensor
+    slope: torch.Tensor
+    start: torch.Tensor
+
+
+def _span_pixels(spans: _Spans, col_lo: torch.Tensor, ncols: torch.Tensor, F: int,
+                 height: int, width: int, dtype: torch.dtype) -> _Candidates | None:
+    """Enumerate the covered pixels of the spans (None when no span covers a pixel centre);
+    ``dtype`` is that of the pixel coordinates."""
+    sid = torch.nonzero(ncols).squeeze(1)
+    ncols = _take(ncols, sid)
+    n_pix = int(ncols.sum()) if sid.numel() else 0
+    if n_pix == 0:
+        return None
+    g = _take(spans.tri, sid)  # global triangle id per span
+    t_span = g // F
+    col0 = _take(col_lo, sid).long()
+    first = torch.cumsum(ncols, 0) - ncols
+    # pixel p of span s: column = p + (col0[s] - first[s]), flat index = p + base[s]
+    span_i = torch.stack([(t_span * height + _take(spans.row, sid).long()) * width + col0
+                          - first, col0 - first, g - t_span * F], -1)
+    ks, ycs = _take(spans.table, sid), _take(spans.yc, sid).unsqueeze(-1)
+    Cp = (ks.shape[1] - 7) // 3
+    sx = ks[:, 7:7 + Cp]
+    s0 = ks[:, 7 + Cp:7 + 2 * Cp] * ycs + ks[:, 7 + 2 * Cp:]  # value at x = 0 on this row
+    dev = ks.device
+    owner = torch.repeat_interleave(torch.arange(sid.numel(), device=dev), ncols)
+    ar = torch.arange(n_pix, device=dev)
+    si = _take(span_i, owner)
+    return _Candidates(pixel=ar + si[:, 0], cx=(ar + si[:, 1]).to(dtype) + 0.5,
+                       face=si[:, 2], owner=owner, frame=t_span, slope=sx, start=s0)
+
+
+def _depth_test(c: _Candidates, n_pixels: int, fbits: int, qbits: int,
+                with_attributes: bool, perspective: bool) -> Fragments:
+    """Keep the nearest candidate of every pixel and interpolate its attributes.
+
+    Z-buffer and triangle id in one pass: key = (quantised depth << fbits) | face, reduced
+    with ``amin`` over the ``n_pixels`` = T * H * W image pixels.
+    """
+    zsp = _take(torch.stack([c.slope[:, 0], c.start[:, 0]], -1), c.owner)
+    q = (zsp[:, 0] * c.cx + zsp[:, 1]).clamp_(0.0, float(2 ** qbits)).to(torch.int64)
+    key = (q << fbits) | c.face
+    zbuf = torch.full((n_pixels,), _KEY_MAX, dtype=torch.int64, device=key.device)
+    zbuf.scatter_reduce_(0, c.pixel, key, reduce="amin", include_self=True)
+    win = torch.nonzero(zbuf.index_select(0, c.pixel) == key).squeeze(1)  # one per pixel
+    ow = _take(c.owner, win)
+    out_attr = None
+    if with_attributes:
+        cxw = _take(c.cx, win).unsqueeze(-1)
+        a = _take(c.slope[:, 1:], ow) * cxw + _take(c.start[:, 1:], ow)
+        if perspective:
+            a = a[:, 1:] / a[:, :1].clamp_min(1e-30)
+        out_attr = a
+    return Fragments(_take(c.pixel, win), _take(c.frame, ow), _take(c.face, win), out_attr)
+
+
 def rasterize(xy: torch.Tensor, zkey: torch.Tensor, faces: torch.Tensor, height: int,
               width: int, *, attributes: torch.Tensor | None = None,
               inv_z: torch.Tensor | None = None, cull_backfaces: bool = False,
@@ -343,132 +572,24 @@ def rasterize(xy: torch.Tensor, zkey: torch.Tensor, faces: torch.Tensor, height:
     Returns:
         :class:`Fragments` of the visible triangle at each covered pixel.
     """
-    T, V, _ = xy.shape
+    T = xy.shape[0]
     F = faces.shape[0]
     dev, dt = xy.device, xy.dtype
-    empty = torch.zeros(0, dtype=torch.long, device=dev)
     if F == 0:
-        return Fragments(empty, empty, empty, None if attributes is None else
-                         torch.zeros(0, attributes.shape[-1], dtype=dt, device=dev))
+        return _no_fragments(attributes, dev, dt)
     flat = faces.reshape(-1)
-    tri = xy.index_select(1, flat).reshape(T, F, 3, 2)
-    x0, y0 = tri[..., 0, 0], tri[..., 0, 1]
-    x1, y1 = tri[..., 1, 0], tri[..., 1, 1]
-    x2, y2 = tri[..., 2, 0], tri[..., 2, 1]
-    # signed doubled area; on screen y points down, so world-CCW (front) triangles are < 0
-    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-    ok = torch.isfinite(area) & (area.abs() > 1e-12)
-    if cull_backfaces:
-        ok &= area < 0
-    if valid is not None:
-        ok &= valid.index_select(1, flat).reshape(T, F, 3).all(-1)
-    inv_area = 1.0 / torch.where(ok, area, torch.ones_like(area))
-    # barycentrics b1 = a1 x + c1 y + d1, b2 likewise, b0 = 1 - b1 - b2 (affine in x, y)
-    a1, c1 = (y2 - y0) * inv_area, -(x2 - x0) * inv_area
-    a2, c2 = -(y1 - y0) * inv_area, (x1 - x0) * inv_area
-    d1 = -(a1 * x0 + c1 * y0)
-    d2 = -(a2 * x0 + c2 * y0)
-
-    # channels interpolated per pixel: depth first (normalised per frame to [0, 2^qbits] so it
-    # quantises straight into the key), then attributes
-    fbits = max(1, int(F - 1).bit_length())
-    qbits = min(52 if dt == torch.float64 else 24, 62 - fbits)
-    zmin = zkey.amin(1, keepdim=True)
-    zscale = float(2 ** qbits) / (zkey.amax(1, keepdim=True) - zmin).clamp_min(1e-30)
-    chans = [((zkey - zmin) * zscale).unsqueeze(-1)]
-    n_attr = 0
-    if attributes is not None:
-        att = attributes.to(dt).expand(T, V, attributes.shape[-1])
-        n_attr = att.shape[-1]
-        if inv_z is not None:  # attr / z and 1 / z are affine in screen space
-            chans += [inv_z.unsqueeze(-1), att * inv_z.unsqueeze(-1)]
-        else:
-            chans.append(att)
-    vals = torch.cat(chans, -1).index_select(1, flat).reshape(T, F, 3, -1)
-    D1, D2 = vals[:, :, 1] - vals[:, :, 0], vals[:, :, 2] - vals[:, :, 0]
-    slope_x = a1.unsqueeze(-1) * D1 + a2.unsqueeze(-1) * D2  # (T, F, C')
-    slope_y = c1.unsqueeze(-1) * D1 + c2.unsqueeze(-1) * D2
-    offset = vals[:, :, 0] + d1.unsqueeze(-1) * D1 + d2.unsqueeze(-1) * D2
-    Cp = vals.shape[-1]
-
-    # rows whose pixel centre lies within the triangle's vertical extent
-    ys = tri[..., 1]
-    r0 = torch.ceil(ys.amin(-1) - 0.5).clamp(0, height)
-    r1 = torch.floor(ys.amax(-1) - 0.5).clamp(-1, height - 1)
-    ok &= torch.isfinite(r0 + r1)
-    nrows = torch.where(ok, r1 - r0 + 1, torch.zeros_like(r0)).clamp_min(0).reshape(-1).long()
-    tid = torch.nonzero(nrows).squeeze(1)  # global triangle ids t * F + f with rows
-    nrows = _take(nrows, tid)
-    n_spans = int(nrows.sum()) if tid.numel() else 0
-    if n_spans == 0:
-        return Fragments(empty, empty, empty, None if attributes is None else
-                         torch.zeros(0, n_attr, dtype=dt, device=dev))
-    tri_tab = torch.cat([torch.stack([a1, c1, d1, a2, c2, d2, r0], -1), slope_x, slope_y,
-                         offset], -1).reshape(T * F, 7 + 3 * Cp)
-    tri_tab = _take(tri_tab, tid)
-    owner = torch.repeat_interleave(torch.arange(tid.numel(), device=dev), nrows)
-    first = torch.cumsum(nrows, 0) - nrows
-    row_local = torch.arange(n_spans, device=dev) - _take(first, owner)
-    k = _take(tri_tab, owner)  # (S, 7 + 3C')
-    row = k[:, 6] + row_local.to(dt)
-    yc = row + 0.5
-    A1, E1 = k[:, 0], k[:, 1] * yc + k[:, 2]
-    A2, E2 = k[:, 3], k[:, 4] * yc + k[:, 5]
-    A0, E0 = -(A1 + A2), 1.0 - E1 - E2
-    # solve A x + E >= -eps on each edge for the span's x interval (eps: pixel centres on a
-    # shared edge go to both triangles rather than neither; the z-test picks one)
-    eps = 1e-6
-    inf = torch.tensor(float("inf"), device=dev, dtype=dt)
-    lo = torch.full_like(A1, -float("inf"))
-    hi = torch.full_like(A1, float("inf"))
-    feasible = torch.ones_like(A1, dtype=torch.bool)
-    for A, E in ((A0, E0), (A1, E1), (A2, E2)):
-        bound = (-eps - E) / torch.where(A == 0, torch.ones_like(A), A)
-        lo = torch.maximum(lo, torch.where(A > 0, bound, -inf))
-        hi = torch.minimum(hi, torch.where(A < 0, bound, inf))
-        feasible &= (A != 0) | (E >= -eps)
-    col_lo = torch.ceil(lo - 0.5).clamp(0, width)
-    col_hi = torch.floor(hi - 0.5).clamp(-1, width - 1)
-    ncols = torch.where(feasible, col_hi - col_lo + 1, torch.zeros_like(col_lo))
-    ncols = ncols.clamp_min(0).long()
-    sid = torch.nonzero(ncols).squeeze(1)
-    ncols = _take(ncols, sid)
-    n_pix = int(ncols.sum()) if sid.numel() else 0
-    if n_pix == 0:
-        return Fragments(empty, empty, empty, None if attributes is None else
-                         torch.zeros(0, n_attr, dtype=dt, device=dev))
-    g = _take(_take(tid, owner), sid)  # global triangle id per span
-    t_span = g // F
-    col0 = _take(col_lo, sid).long()
-    first = torch.cumsum(ncols, 0) - ncols
-    # pixel p of span s: column = p + (col0[s] - first[s]), flat index = p + base[s]
-    span_i = torch.stack([(t_span * height + _take(row, sid).long()) * width + col0 - first,
-                          col0 - first, g - t_span * F], -1)
-    ks, ycs = _take(k, sid), _take(yc, sid).unsqueeze(-1)
-    sx = ks[:, 7:7 + Cp]
-    s0 = ks[:, 7 + Cp:7 + 2 * Cp] * ycs + ks[:, 7 + 2 * Cp:]  # value at x = 0 on this row
-    owner = torch.repeat_interleave(torch.arange(sid.numel(), device=dev), ncols)
-    ar = torch.arange(n_pix, device=dev)
-    si = _take(span_i, owner)
-    pix = ar + si[:, 0]
-    cx = (ar + si[:, 1]).to(dt) + 0.5
-    zsp = _take(torch.stack([sx[:, 0], s0[:, 0]], -1), owner)
-    q = (zsp[:, 0] * cx + zsp[:, 1]).clamp_(0.0, float(2 ** qbits)).to(torch.int64)
-    # z-buffer and triangle id in one pass: key = (quantised depth << fbits) | face
-    fid = si[:, 2]
-    key = (q << fbits) | fid
-    zbuf = torch.full((T * height * width,), _KEY_MAX, dtype=torch.int64, device=dev)
-    zbuf.scatter_reduce_(0, pix, key, reduce="amin", include_self=True)
-    win = torch.nonzero(zbuf.index_select(0, pix) == key).squeeze(1)  # one per covered pixel
-    ow = _take(owner, win)
-    out_attr = None
-    if attributes is not None:
-        cxw = _take(cx, win).unsqueeze(-1)
-        a = _take(sx[:, 1:], ow) * cxw + _take(s0[:, 1:], ow)
-        if inv_z is not None:
-            a = a[:, 1:] / a[:, :1].clamp_min(1e-30)
-        out_attr = a
-    return Fragments(_take(pix, win), _take(t_span, ow), _take(fid, win), out_attr)
+    tri, ok, bary = _triangle_setup(xy, flat, F, cull_backfaces, valid)
+    fbits, qbits = _key_bits(F, dt)
+    planes = _channel_planes(zkey, attributes, inv_z, flat, bary, qbits)
+    spans = _row_spans(tri, ok, bary, planes, height)
+    if spans is None:
+        return _no_fragments(attributes, dev, dt)
+    col_lo, ncols = _span_columns(spans, width)
+    cands = _span_pixels(spans, col_lo, ncols, F, height, width, dt)
+    if cands is None:
+        return _no_fragments(attributes, dev, dt)
+    return _depth_test(cands, T * height * width, fbits, qbits, attributes is not None,
+                       inv_z is not None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -513,6 +634,113 @@ def prepare_texture(texture: ArrayLike, device: torch.device | str | None = None
     return (tex[..., :3].to(device=device, dtype=dtype) / scale).contiguous()
 
 
+def _mesh_tensors(vertices: ArrayLike, faces: ArrayLike) -> tuple[torch.Tensor, torch.Tensor,
+                                                                  bool]:
+    """Checked render inputs: vertices (T, V, 3) float, faces (F, 3) int64 on their device,
+    and whether a single (V, 3) mesh was given."""
+    v = _as_float_tensor(vertices, "vertices")
+    single = v.dim() == 2
+    if single:
+        v = v.unsqueeze(0)
+    if v.dim() != 3 or v.shape[-1] != 3:
+        raise ValueError(f"vertices must be (V, 3) or (T, V, 3), got {tuple(v.shape)}")
+    V = v.shape[1]
+    f = torch.as_tensor(np.asarray(faces) if not isinstance(faces, torch.Tensor) else faces)
+    f = f.to(device=v.device, dtype=torch.long)
+    if f.dim() != 2 or f.shape[1] != 3:
+        raise ValueError(f"faces must be (F, 3), got {tuple(f.shape)}")
+    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= V):
+        raise ValueError(f"faces index vertices outside 0..{V - 1}")
+    return v, f, single
+
+
+def _project_mesh(v: torch.Tensor, poses: Any, camera: Camera, height: int, width: int
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None,
+                             torch.Tensor | None]:
+    """Pose and project (T, V, 3) vertices onto a ``height`` x ``width`` image.
+
+    Returns:
+        p (T, V, 3) posed vertices (non-finite ones zeroed), xy (T, V, 2), zkey (T, V),
+        inv_z (T, V) or None (see the cameras' ``project``), and valid (T, V) bool, or None
+        when every vertex is finite and in front of the camera.
+    """
+    p = apply_poses(v, poses)
+    finite = torch.isfinite(p).all(-1)
+    p = torch.where(finite.unsqueeze(-1), p, torch.zeros_like(p))
+    xy, zkey, inv_z = camera.project(p, width, height)
+    valid = finite if inv_z is None else finite & (inv_z > 0)
+    return p, xy, zkey, inv_z, None if bool(valid.all()) else valid
+
+
+def _vertex_attributes(p: torch.Tensor, f: torch.Tensor, valid: torch.Tensor | None,
+                       perspective: bool, uv: ArrayLike | None, texture: ArrayLike | None,
+                       vertex_colors: ArrayLike | None
+                       ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Per-vertex channels to interpolate, (T, V, C): normal (3) [+ position (3), under
+    perspective, for the view vector] [+ uv (2) | colour (3)]; and the prepared texture
+    (H, W, 3) float or None."""
+    T, V, _ = p.shape
+    dev, dt = p.device, p.dtype
+    chans = [vertex_normals(p, f, valid)]
+    if perspective:
+        chans.append(p)
+    tex = None
+    if texture is not None:
+        if uv is None:
+            raise ValueError("texture given without uv")
+        uvt = _as_float_tensor(uv, "uv", device=dev, dtype=dt)
+        if uvt.shape != (V, 2):
+            raise ValueError(f"uv must be (V, 2) = ({V}, 2), got {tuple(uvt.shape)}")
+        tex = prepare_texture(texture, dev, dt)
+        chans.append(uvt.expand(T, V, 2))
+    elif vertex_colors is not None:
+        vc = _as_float_tensor(vertex_colors, "vertex_colors", device=dev, dtype=dt)
+        chans.append(vc.reshape(-1, V, 3).expand(T, V, 3))
+    return torch.cat(chans, -1), tex
+
+
+def _shade_fragments(frags: Fragments, n_pixels: int, camera: Camera, lights: list[Light],
+                     tex: torch.Tensor | None, vertex_colors: bool, color: RGB,
+                     background: RGB, perspective: bool, dtype: torch.dtype) -> torch.Tensor:
+    """(n_pixels, 3) uint8 image: the background, with the covered pixels shaded.
+
+    Shades straight to uint8 (no full-image float pass). ``frags.attributes`` are laid out as
+    in :func:`_vertex_attributes`; ``vertex_colors`` says whether they end in a colour.
+    """
+    dev = frags.pixel.device
+    bg = torch.tensor(background, device=dev, dtype=dtype).clamp(0, 1)
+    img = ((bg * 255.0 + 0.5).to(torch.uint8)).expand(n_pixels, 3).clone()
+    if frags.pixel.numel():
+        a = frags.attributes
+        assert a is not None
+        n = a[:, :3]
+        if not perspective:
+            view = None  # orthographic: (0, 0, 1) everywhere
+            rest = a[:, 3:]
+        else:
+            view = torch.tensor(camera.eye(), device=dev, dtype=dtype) - a[:, 3:6]
+            view = view / torch.linalg.vector_norm(view, dim=-1, keepdim=True).clamp_min(1e-20)
+            rest = a[:, 6:]
+        if tex is not None:
+            albedo = sample_texture(tex, rest[:, :2])
+        elif vertex_colors:
+            albedo = rest[:, :3]
+        else:
+            albedo = torch.tensor(color, device=dev, dtype=dtype)
+        rgb = _shade(n, view, albedo, lights, frags.frame)
+        img.index_copy_(0, frags.pixel, (rgb * 255.0 + 0.5).clamp_(0.0, 255.0).to(torch.uint8))
+    return img
+
+
+def _box_filter(img: torch.Tensor, ss: int) -> torch.Tensor:
+    """(T, H * ss, W * ss, 3) uint8 -> (T, H, W, 3): mean over ss x ss blocks, rounded."""
+    if ss == 1:
+        return img
+    T, Hs, Ws, _ = img.shape
+    acc = img.reshape(T, Hs // ss, ss, Ws // ss, ss, 3).to(torch.int32).sum(dim=(2, 4))
+    return ((acc + (ss * ss) // 2) // (ss * ss)).to(torch.uint8)
+
+
 def render_frames(vertices: ArrayLike, faces: ArrayLike, *, camera: Camera | None = None,
                   light: Light | Sequence[Light] | None = None, poses: Any = None,
                   size: int | tuple[int, int] = 512, uv: ArrayLike | None = None,
@@ -542,20 +770,8 @@ def render_frames(vertices: ArrayLike, faces: ArrayLike, *, camera: Camera | Non
     Returns:
         uint8 tensor (H, W, 3) for (V, 3) input or (T, H, W, 3), on the vertices' device.
     """
-    v = _as_float_tensor(vertices, "vertices")
-    single = v.dim() == 2
-    if single:
-        v = v.unsqueeze(0)
-    if v.dim() != 3 or v.shape[-1] != 3:
-        raise ValueError(f"vertices must be (V, 3) or (T, V, 3), got {tuple(v.shape)}")
-    dev, dt = v.device, v.dtype
-    T, V, _ = v.shape
-    f = torch.as_tensor(np.asarray(faces) if not isinstance(faces, torch.Tensor) else faces)
-    f = f.to(device=dev, dtype=torch.long)
-    if f.dim() != 2 or f.shape[1] != 3:
-        raise ValueError(f"faces must be (F, 3), got {tuple(f.shape)}")
-    if f.numel() and (int(f.min()) < 0 or int(f.max()) >= V):
-        raise ValueError(f"faces index vertices outside 0..{V - 1}")
+    v, f, single = _mesh_tensors(vertices, faces)
+    T = v.shape[0]
     H, W = _size_hw(size)
     ss = int(supersample)
     if ss < 1:
@@ -564,61 +780,15 @@ def render_frames(vertices: ArrayLike, faces: ArrayLike, *, camera: Camera | Non
         camera = frame_camera(v, size=(W, H), poses=poses)
     lights = _per_frame_lights(light, T)
 
-    p = apply_poses(v, poses)
-    finite = torch.isfinite(p).all(-1)
-    p = torch.where(finite.unsqueeze(-1), p, torch.zeros_like(p))
     Hs, Ws = H * ss, W * ss
-    xy, zkey, inv_z = camera.project(p, Ws, Hs)
-    valid = finite if inv_z is None else finite & (inv_z > 0)
-    all_valid = bool(valid.all())
-
-    # per-vertex attributes to interpolate: normal (3) [+ position (3)] [+ uv (2) | colour (3)]
-    chans = [vertex_normals(p, f, None if all_valid else valid)]
-    if inv_z is not None:
-        chans.append(p)
-    tex = None
-    if texture is not None:
-        if uv is None:
-            raise ValueError("texture given without uv")
-        uvt = _as_float_tensor(uv, "uv", device=dev, dtype=dt)
-        if uvt.shape != (V, 2):
-            raise ValueError(f"uv must be (V, 2) = ({V}, 2), got {tuple(uvt.shape)}")
-        tex = prepare_texture(texture, dev, dt)
-        chans.append(uvt.expand(T, V, 2))
-    elif vertex_colors is not None:
-        vc = _as_float_tensor(vertex_colors, "vertex_colors", device=dev, dtype=dt)
-        chans.append(vc.reshape(-1, V, 3).expand(T, V, 3))
-    frags = rasterize(xy, zkey, f, Hs, Ws, attributes=torch.cat(chans, -1), inv_z=inv_z,
-                      cull_backfaces=cull_backfaces,
-                      valid=None if all_valid else valid)
-
-    # shade straight to uint8 (no full-image float pass); supersampled frames are box-filtered
-    bg = torch.tensor(background, device=dev, dtype=dt).clamp(0, 1)
-    img = ((bg * 255.0 + 0.5).to(torch.uint8)).expand(T * Hs * Ws, 3).clone()
-    if frags.pixel.numel():
-        a = frags.attributes
-        assert a is not None
-        n = a[:, :3]
-        if inv_z is None:
-            view = None  # orthographic: (0, 0, 1) everywhere
-            rest = a[:, 3:]
-        else:
-            view = torch.tensor(camera.eye(), device=dev, dtype=dt) - a[:, 3:6]
-            view = view / torch.linalg.vector_norm(view, dim=-1, keepdim=True).clamp_min(1e-20)
-            rest = a[:, 6:]
-        if tex is not None:
-            albedo = sample_texture(tex, rest[:, :2])
-        elif vertex_colors is not None:
-            albedo = rest[:, :3]
-        else:
-            albedo = torch.tensor(color, device=dev, dtype=dt)
-        rgb = _shade(n, view, albedo, lights, frags.frame)
-        img.index_copy_(0, frags.pixel, (rgb * 255.0 + 0.5).clamp_(0.0, 255.0).to(torch.uint8))
-
-    out = img.reshape(T, Hs, Ws, 3)
-    if ss > 1:  # box filter: mean over ss x ss blocks, rounded
-        acc = out.reshape(T, H, ss, W, ss, 3).to(torch.int32).sum(dim=(2, 4))
-        out = ((acc + (ss * ss) // 2) // (ss * ss)).to(torch.uint8)
+    p, xy, zkey, inv_z, valid = _project_mesh(v, poses, camera, Hs, Ws)
+    perspective = inv_z is not None
+    attrs, tex = _vertex_attributes(p, f, valid, perspective, uv, texture, vertex_colors)
+    frags = rasterize(xy, zkey, f, Hs, Ws, attributes=attrs, inv_z=inv_z,
+                      cull_backfaces=cull_backfaces, valid=valid)
+    img = _shade_fragments(frags, T * Hs * Ws, camera, lights, tex, vertex_colors is not None,
+                           color, background, perspective, v.dtype)
+    out = _box_filter(img.reshape(T, Hs, Ws, 3), ss)
     return out[0] if single else out
 
 
