@@ -131,6 +131,30 @@ def find_anatomy(v: np.ndarray, base: dict[str, np.ndarray]) -> Anatomy:
     return an
 
 
+@dataclass
+class ShapeWeights:
+    """Region weights shared by several blendshapes of one template, each (V,) in [0, 1].
+
+    Attributes:
+        left: 0 → 1 across the midline toward +x (the subject's left).
+        jaw: how much a vertex follows the mandible (:meth:`RigAuthor.jaw_weight`).
+        upper_lip, lower_lip: one lip each, falling off onto the skin around it.
+        lips: the larger of the two.
+        mouth: falloff around the whole mouth.
+        corner: falloff around the subject's left mouth corner.
+        cheek: the subject's left cheek above that corner (where a smile bulges).
+    """
+
+    left: np.ndarray
+    jaw: np.ndarray
+    upper_lip: np.ndarray
+    lower_lip: np.ndarray
+    lips: np.ndarray
+    mouth: np.ndarray
+    corner: np.ndarray
+    cheek: np.ndarray
+
+
 class RigAuthor:
     """Writes the expression blendshapes for one template.
 
@@ -245,29 +269,52 @@ class RigAuthor:
 
     # ---- the shapes ----------------------------------------------------------------------
     def shapes(self) -> dict[str, np.ndarray]:
-        v, an = self.v, self.an
+        """Every expression blendshape, (V, 3) metres at weight 1.0, in :data:`SHAPE_NAMES`
+        order. Built region by region; regions share the weights of :meth:`shape_weights`."""
+        w = self.shape_weights()
+        out = self._jaw_shapes(w)
+        out.update(self._mouth_shapes(w, out["jawOpen"]))
+        out.update(self._corner_shapes(w))
+        out.update(self._lip_shapes(w))
+        out.update(self._brow_shapes(w))
+        out.update(self._cheek_nose_shapes(w))
+        out.update(self._eyelid_shapes(w))
+        return {k: out[k] for k in SHAPE_NAMES}
+
+    def shape_weights(self) -> ShapeWeights:
+        """The region weights several shapes share (see :class:`ShapeWeights`)."""
+        v = self.v
         L = self.left_side()
-        jaw_w = self.jaw_weight()
         up_w, lo_w = self.lip_weight("upper"), self.lip_weight("lower")
-        lips_w = np.maximum(up_w, lo_w)
-        mouth_w = self.mouth_weight()
-        corner = self.corner_weight()
         cheek_c = v[self.corner_l] + np.array([12 * MM, 22 * MM, -6 * MM])
-        cheek_w = G.gaussian(np.linalg.norm(v - cheek_c, axis=1), 14 * MM) * L
-        out: dict[str, np.ndarray] = {}
+        return ShapeWeights(
+            left=L, jaw=self.jaw_weight(), upper_lip=up_w, lower_lip=lo_w,
+            lips=np.maximum(up_w, lo_w), mouth=self.mouth_weight(),
+            corner=self.corner_weight(),
+            cheek=G.gaussian(np.linalg.norm(v - cheek_c, axis=1), 14 * MM) * L)
 
-        def pair(name: str, d_left: np.ndarray) -> None:
-            out[f"{name}Left"] = d_left
-            out[f"{name}Right"] = self.mirror_field(d_left)
+    def pair(self, name: str, d_left: np.ndarray) -> dict[str, np.ndarray]:
+        """``{name}Left`` = ``d_left`` (authored for x > 0) and ``{name}Right``, its mirror."""
+        return {f"{name}Left": d_left, f"{name}Right": self.mirror_field(d_left)}
 
-        # Jaw: a rotation about the joints, weighted by how much each vertex rides the jaw.
-        jaw_open = self.rotate_about_x(jaw_w, 0.26, self.jaw_pivot())
-        out["jawOpen"] = jaw_open
-        out["jawForward"] = jaw_w[:, None] * np.array([0, 0, 6 * MM])
-        pair("jaw", jaw_w[:, None] * np.array([7 * MM, 0, 0]))
+    def _left_eye(self) -> str:
+        """Key ("left"/"right") of the eye contours on the subject's left (x > 0)."""
+        return "left" if self.v[self.an.eye_ring["left"], 0].mean() > 0 else "right"
 
-        # Lips. mouthClose brings the lips together against an open jaw: it cancels about
-        # half of jawOpen's lip opening (mouthClose ≈ 1 closes the lips at jawOpen ≈ 0.5).
+    def _jaw_shapes(self, w: ShapeWeights) -> dict[str, np.ndarray]:
+        """jawOpen, jawForward, jawLeft/Right."""
+        # a rotation about the joints, weighted by how much each vertex rides the jaw
+        jaw_w = w.jaw
+        return {"jawOpen": self.rotate_about_x(jaw_w, 0.26, self.jaw_pivot()),
+                "jawForward": jaw_w[:, None] * np.array([0, 0, 6 * MM]),
+                **self.pair("jaw", jaw_w[:, None] * np.array([7 * MM, 0, 0]))}
+
+    def _mouth_shapes(self, w: ShapeWeights, jaw_open: np.ndarray) -> dict[str, np.ndarray]:
+        """mouthClose (against ``jaw_open``), mouthFunnel, mouthPucker, mouthLeft/Right."""
+        v, an = self.v, self.an
+        jaw_w, up_w, mouth_w = w.jaw, w.upper_lip, w.mouth
+        # mouthClose brings the lips together against an open jaw: it cancels about half of
+        # jawOpen's lip opening (mouthClose ≈ 1 closes the lips at jawOpen ≈ 0.5).
         lower_ride = G.gaussian(self.geo(an.lower_lip), 9 * MM) * (1 - jaw_w * 0.5)
         hinge, ramp = self.hinge_ramp()
         lower_ride[an.lower_lip] = ramp[an.lower_lip]
@@ -275,7 +322,6 @@ class RigAuthor:
         lower_ride[hinge] = 0.0
         lip_close = -0.45 * jaw_open * lower_ride[:, None]
         lip_close += up_w[:, None] * np.array([0, -2.0 * MM, 0.5 * MM])
-        out["mouthClose"] = lip_close
 
         funnel = mouth_w[:, None] * np.array([0, 0, 7 * MM])
         # the lips part into an "O": inner contours open vertically, least at the corners
@@ -286,70 +332,86 @@ class RigAuthor:
         open_lo[an.upper_lip] = 0.0
         funnel[:, 1] += open_up * 2.5 * MM - open_lo * 3.5 * MM
         funnel[:, 0] -= mouth_w * v[:, 0] * 0.22 * G.smoothstep(np.abs(v[:, 0]) / (25 * MM))
-        out["mouthFunnel"] = funnel
         pucker = mouth_w[:, None] * np.array([0, 0, 9 * MM])
         pucker[:, 0] -= mouth_w * v[:, 0] * 0.38
         pucker += self.toward_mouth_line(an.lips, 0.25) * mouth_w[:, None]
-        out["mouthPucker"] = pucker
-        pair("mouth", mouth_w[:, None] * np.array([6 * MM, 0, 0]))
+        return {"mouthClose": lip_close, "mouthFunnel": funnel, "mouthPucker": pucker,
+                **self.pair("mouth", mouth_w[:, None] * np.array([6 * MM, 0, 0]))}
 
-        pair("mouthSmile", corner[:, None] * np.array([5 * MM, 6 * MM, -3 * MM])
-             + cheek_w[:, None] * np.array([0, 2.5 * MM, 1.5 * MM]))
-        pair("mouthFrown", corner[:, None] * np.array([1.5 * MM, -5 * MM, -1 * MM]))
-        pair("mouthDimple", corner[:, None] * np.array([2.5 * MM, 0.5 * MM, -4 * MM]))
-        pair("mouthStretch", corner[:, None] * np.array([6 * MM, -2.5 * MM, -1.5 * MM]))
+    def _corner_shapes(self, w: ShapeWeights) -> dict[str, np.ndarray]:
+        """Mouth-corner pairs: mouthSmile, mouthFrown, mouthDimple, mouthStretch."""
+        corner = w.corner[:, None]
+        return {
+            **self.pair("mouthSmile", corner * np.array([5 * MM, 6 * MM, -3 * MM])
+                        + w.cheek[:, None] * np.array([0, 2.5 * MM, 1.5 * MM])),
+            **self.pair("mouthFrown", corner * np.array([1.5 * MM, -5 * MM, -1 * MM])),
+            **self.pair("mouthDimple", corner * np.array([2.5 * MM, 0.5 * MM, -4 * MM])),
+            **self.pair("mouthStretch", corner * np.array([6 * MM, -2.5 * MM, -1.5 * MM])),
+        }
 
+    def _lip_shapes(self, w: ShapeWeights) -> dict[str, np.ndarray]:
+        """mouthRoll/Shrug Lower/Upper, mouthPress, mouthLowerDown and mouthUpperUp pairs."""
+        an = self.an
+        up_w, lo_w, L = w.upper_lip, w.lower_lip, w.left
         roll_lo = self.toward_mouth_line(an.lower_lip, 0.45) * lo_w[:, None]
         roll_lo += lo_w[:, None] * np.array([0, 0, -3.5 * MM])
         roll_lo[an.upper_lip] = 0
-        out["mouthRollLower"] = roll_lo
         roll_up = self.toward_mouth_line(an.upper_lip, 0.3) * up_w[:, None]
         roll_up += up_w[:, None] * np.array([0, 0, -2.0 * MM])
         roll_up[an.lower_lip] = 0
-        out["mouthRollUpper"] = roll_up
-        chin_w = G.gaussian(self.geo([CHIN]), 25 * MM) * jaw_w
-        out["mouthShrugLower"] = (lo_w * 0.8 + chin_w * 0.6)[:, None] * np.array(
-            [0, 2.5 * MM, 2 * MM])
-        out["mouthShrugUpper"] = up_w[:, None] * np.array([0, 2 * MM, 1.5 * MM])
-        press = self.toward_mouth_line(an.lips, 0.35) * (lips_w * L)[:, None]
-        press += (corner * lips_w)[:, None] * np.array([2 * MM, 0, 0])
-        pair("mouthPress", press)
-        pair("mouthLowerDown", (lo_w * L)[:, None] * np.array([0, -5 * MM, 1 * MM]))
-        pair("mouthUpperUp", (up_w * L)[:, None] * np.array([0, 4.5 * MM, 1 * MM]))
+        chin_w = G.gaussian(self.geo([CHIN]), 25 * MM) * w.jaw
+        press = self.toward_mouth_line(an.lips, 0.35) * (w.lips * L)[:, None]
+        press += (w.corner * w.lips)[:, None] * np.array([2 * MM, 0, 0])
+        return {
+            "mouthRollLower": roll_lo, "mouthRollUpper": roll_up,
+            "mouthShrugLower": (lo_w * 0.8 + chin_w * 0.6)[:, None] * np.array(
+                [0, 2.5 * MM, 2 * MM]),
+            "mouthShrugUpper": up_w[:, None] * np.array([0, 2 * MM, 1.5 * MM]),
+            **self.pair("mouthPress", press),
+            **self.pair("mouthLowerDown", (lo_w * L)[:, None] * np.array([0, -5 * MM, 1 * MM])),
+            **self.pair("mouthUpperUp", (up_w * L)[:, None] * np.array([0, 4.5 * MM, 1 * MM])),
+        }
 
-        # Brows and upper face.
+    def _brow_shapes(self, w: ShapeWeights) -> dict[str, np.ndarray]:
+        """browDown pair, browInnerUp (both sides), browOuterUp pair."""
+        v, an, L = self.v, self.an, w.left
         brow_l = an.brow["left"] if v[an.brow["left"], 0].mean() > 0 else an.brow["right"]
         brow_w = G.gaussian(self.geo(brow_l), 7 * MM) * (v[:, 1] > v[brow_l, 1].min() - 8 * MM)
         brow_w = G.smooth_field(self.graph, brow_w * L, np.zeros(self.V, bool), 3)
         x_in, x_out = v[brow_l, 0].min(), v[brow_l, 0].max()
         t = np.clip((v[:, 0] - x_in) / (x_out - x_in), 0, 1)
-        pair("browDown", brow_w[:, None] * np.array([-1.5 * MM, -4.5 * MM, 0.5 * MM]))
         inner_brow = brow_w * (1 - t) ** 1.5
         inner_up = inner_brow + inner_brow[self.mirror]
-        out["browInnerUp"] = inner_up[:, None] * np.array([0, 5 * MM, 0])
-        pair("browOuterUp", (brow_w * t**1.5)[:, None] * np.array([0, 5.5 * MM, 0]))
+        return {
+            **self.pair("browDown", brow_w[:, None] * np.array([-1.5 * MM, -4.5 * MM, 0.5 * MM])),
+            "browInnerUp": inner_up[:, None] * np.array([0, 5 * MM, 0]),
+            **self.pair("browOuterUp", (brow_w * t**1.5)[:, None] * np.array([0, 5.5 * MM, 0])),
+        }
 
-        # Cheeks and nose.
+    def _cheek_nose_shapes(self, w: ShapeWeights) -> dict[str, np.ndarray]:
+        """cheekPuff (both sides), cheekSquint and noseSneer pairs."""
+        v, an, L = self.v, self.an, w.left
         puff_c = np.array([0.0, self.mouth_y + 5 * MM, v[:, 2].min()])
         lat = v - puff_c
         lat[:, 1] = 0
         lat /= np.maximum(np.linalg.norm(lat, axis=1, keepdims=True), 1e-9)
         puff_w = (G.gaussian(np.abs(np.abs(v[:, 0]) - 35 * MM), 14 * MM)
                   * G.gaussian(v[:, 1] - (self.mouth_y + 8 * MM), 18 * MM))
-        out["cheekPuff"] = (puff_w * 7 * MM)[:, None] * lat
-        eye_l = "left" if v[an.eye_ring["left"], 0].mean() > 0 else "right"
-        below_eye = v[an.eye_lower[eye_l]].mean(0) + np.array([0, -10 * MM, 0])
+        below_eye = v[an.eye_lower[self._left_eye()]].mean(0) + np.array([0, -10 * MM, 0])
         sq_w = G.gaussian(np.linalg.norm(v - below_eye, axis=1), 10 * MM) * L
-        pair("cheekSquint", sq_w[:, None] * np.array([0, 3 * MM, 1 * MM]))
         wing = v[an.nose][np.argmax(v[an.nose, 0])]
         wing_w = G.gaussian(np.linalg.norm(v - (wing + [0, 2 * MM, 0]), axis=1), 7 * MM) * L
-        pair("noseSneer", wing_w[:, None] * np.array([0.5 * MM, 3 * MM, 0.5 * MM]))
+        return {"cheekPuff": (puff_w * 7 * MM)[:, None] * lat,
+                **self.pair("cheekSquint", sq_w[:, None] * np.array([0, 3 * MM, 1 * MM])),
+                **self.pair("noseSneer", wing_w[:, None] * np.array([0.5 * MM, 3 * MM, 0.5 * MM]))}
 
-        # Eyelids: the upper lid closes onto the lower lid; falloff along the mesh.
+    def _eyelid_shapes(self, w: ShapeWeights) -> dict[str, np.ndarray]:
+        """eyeBlink, eyeSquint and eyeWide pairs: the upper lid closes onto the lower lid,
+        with falloff along the mesh."""
+        v, an = self.v, self.an
+        eye_l = self._left_eye()
         up, lo = an.eye_upper[eye_l], an.eye_lower[eye_l]
         gap = G.interp_curve_y(lo, v, v[up, 0]) - v[up, 1]  # negative: downward
-        lid = np.zeros(self.V)
-        lid_z = np.zeros(self.V)
         d_up = self.geo(up[1:-1])
         near = np.argmin(np.linalg.norm(v[:, None, :] - v[None, up, :], axis=-1), axis=1)
         upper_skin = (v[:, 1] >= G.interp_curve_y(lo, v, v[:, 0]) + 0.5 * MM) & (
@@ -364,14 +426,12 @@ class RigAuthor:
         blink[:, 2] = lid_z
         lower_lift = G.gaussian(self.geo(lo[1:-1]), 3 * MM) * ~upper_skin
         blink[:, 1] += lower_lift * 0.8 * MM
-        pair("eyeBlink", blink)
         squint = np.zeros_like(v)
         squint[:, 1] = 0.25 * lid + lower_lift * 2 * MM
-        pair("eyeSquint", squint)
         wide = np.zeros_like(v)
         wide[:, 1] = fall * corner_fade * 2.2 * MM
-        pair("eyeWide", wide)
-        return {k: out[k] for k in SHAPE_NAMES}
+        return {**self.pair("eyeBlink", blink), **self.pair("eyeSquint", squint),
+                **self.pair("eyeWide", wide)}
 
 
 def identity_basis(v: np.ndarray, faces: np.ndarray, mirror: np.ndarray, an: Anatomy,
