@@ -86,6 +86,115 @@ def _json_meta(meta: Any) -> dict[str, Any]:
     return out
 
 
+def _check_vertices(value: Any) -> np.ndarray:
+    """``vertices`` as float32 (T, V, 3) with T, V > 0."""
+    a = _real_array("vertices", value, "(T, V, 3)", 3)
+    T, V, three = a.shape
+    if three != 3:
+        raise ValueError(f"vertices must have shape (T, V, 3), got {_describe(a)}")
+    if T == 0:
+        raise ValueError("vertices have no frames (T = 0)")
+    if V == 0:
+        raise ValueError("vertices have no vertices (V = 0)")
+    return a
+
+
+def _check_template(value: Any, V: int) -> np.ndarray:
+    """``template`` as float32 (V, 3)."""
+    a = _real_array("template", value, "(V, 3)", 2)
+    if a.shape[1] != 3:
+        raise ValueError(f"template must have shape (V, 3), got {_describe(a)}")
+    if a.shape[0] != V:
+        raise ValueError(f"template has {a.shape[0]} vertices but vertices have {V}")
+    return a
+
+
+def _check_faces(value: Any, V: int) -> np.ndarray:
+    """``faces`` as int32 (F, 3) indexing 0..V-1 (integers only: floats are refused)."""
+    faces = np.asarray(value)
+    if faces.dtype.kind not in "iu":
+        raise ValueError(f"faces must be integers, got dtype {faces.dtype}")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"faces must have shape (F, 3), got {_describe(faces)}")
+    if faces.size and (int(faces.min()) < 0 or int(faces.max()) >= V):
+        raise ValueError(f"faces index vertices {int(faces.min())}..{int(faces.max())} "
+                         f"outside 0..{V - 1}")
+    return np.ascontiguousarray(faces, dtype=np.int32)  # in range, so the cast is safe
+
+
+def _check_fps(value: Any) -> float:
+    """``fps`` as a finite float > 0 (bools are refused, numeric strings accepted)."""
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError("fps must be a number, got a bool")
+    try:
+        fps = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"fps must be a number, got {value!r}") from None
+    if not math.isfinite(fps) or fps <= 0:
+        raise ValueError(f"fps must be a finite number > 0, got {fps}")
+    return fps
+
+
+def _check_units(value: Any) -> None:
+    """``units`` must be a non-empty string (kept as given)."""
+    if not isinstance(value, str) or not value.strip():
+        raise ValueError(f"units must be a non-empty string, got {value!r}")
+
+
+def _check_valid(value: Any, T: int) -> np.ndarray | None:
+    """``valid`` as bool (T,), or None; 0/1 integer flags are accepted."""
+    if value is None:
+        return None
+    valid = np.asarray(value)
+    if valid.dtype.kind in "iu" and np.isin(valid, (0, 1)).all():
+        valid = valid.astype(bool)  # 0/1 flags are unambiguous; other ints are not
+    if valid.dtype.kind != "b":
+        raise ValueError(f"valid must be booleans, got dtype {valid.dtype}")
+    if valid.ndim != 1:
+        raise ValueError(f"valid must have shape (T,), got {_describe(valid)}")
+    _check_frames("valid", valid, T)
+    return np.ascontiguousarray(valid)
+
+
+def _per_frame_array(name: str, value: Any, shape: str, ndim: int, T: int,
+                     tail: tuple[int, ...] = ()) -> np.ndarray | None:
+    """An optional per-frame field as float32, or None.
+
+    Args:
+        shape: the expected shape as written in messages, e.g. ``"(T, L, 3)"``.
+        ndim: its number of dimensions; tail: its fixed trailing sizes, e.g. ``(3,)``.
+        T: the number of frames it must have.
+    """
+    if value is None:
+        return None
+    a = _real_array(name, value, shape, ndim)
+    if a.shape[ndim - len(tail):] != tail:
+        raise ValueError(f"{name} must have shape {shape}, got {_describe(a)}")
+    _check_frames(name, a, T)
+    return a
+
+
+def _check_names(names: Any, coefficients: np.ndarray | None) -> tuple[str, ...] | None:
+    """``coefficient_names`` as a tuple of K distinct str (K columns of ``coefficients``)."""
+    if names is None:
+        return None
+    if isinstance(names, (str, bytes)) or not isinstance(names, (Sequence, np.ndarray)):
+        raise ValueError("coefficient_names must be a sequence of strings")
+    if not all(isinstance(n, str) for n in names):
+        raise ValueError("coefficient_names must all be strings")
+    names = tuple(str(n) for n in names)  # np.str_ -> str
+    if coefficients is None:
+        raise ValueError("coefficient_names given without coefficients")
+    K = coefficients.shape[1]
+    if len(names) != K:
+        raise ValueError(f"coefficient_names has {len(names)} names "
+                         f"but coefficients have K = {K}")
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise ValueError(f"coefficient_names repeats {', '.join(dup)}")
+    return names
+
+
 # --------------------------------------------------------------------------------- the type
 
 @dataclass(eq=False)
@@ -126,91 +235,18 @@ class MeshSequence:
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.vertices = _real_array("vertices", self.vertices, "(T, V, 3)", 3)
-        T, V, three = self.vertices.shape
-        if three != 3:
-            raise ValueError(f"vertices must have shape (T, V, 3), got {_describe(self.vertices)}")
-        if T == 0:
-            raise ValueError("vertices have no frames (T = 0)")
-        if V == 0:
-            raise ValueError("vertices have no vertices (V = 0)")
-
-        self.template = _real_array("template", self.template, "(V, 3)", 2)
-        if self.template.shape[1] != 3:
-            raise ValueError(f"template must have shape (V, 3), got {_describe(self.template)}")
-        if self.template.shape[0] != V:
-            raise ValueError(f"template has {self.template.shape[0]} vertices "
-                             f"but vertices have {V}")
-
-        faces = np.asarray(self.faces)
-        if faces.dtype.kind not in "iu":
-            raise ValueError(f"faces must be integers, got dtype {faces.dtype}")
-        if faces.ndim != 2 or faces.shape[1] != 3:
-            raise ValueError(f"faces must have shape (F, 3), got {_describe(faces)}")
-        if faces.size and (int(faces.min()) < 0 or int(faces.max()) >= V):
-            raise ValueError(f"faces index vertices {int(faces.min())}..{int(faces.max())} "
-                             f"outside 0..{V - 1}")
-        self.faces = np.ascontiguousarray(faces, dtype=np.int32)  # in range, so the cast is safe
-
-        if isinstance(self.fps, (bool, np.bool_)):
-            raise ValueError("fps must be a number, got a bool")
-        try:
-            fps = float(self.fps)
-        except (TypeError, ValueError):
-            raise ValueError(f"fps must be a number, got {self.fps!r}") from None
-        if not math.isfinite(fps) or fps <= 0:
-            raise ValueError(f"fps must be a finite number > 0, got {fps}")
-        self.fps = fps
-
-        if not isinstance(self.units, str) or not self.units.strip():
-            raise ValueError(f"units must be a non-empty string, got {self.units!r}")
-
-        if self.valid is not None:
-            valid = np.asarray(self.valid)
-            if valid.dtype.kind in "iu" and np.isin(valid, (0, 1)).all():
-                valid = valid.astype(bool)  # 0/1 flags are unambiguous; other ints are not
-            if valid.dtype.kind != "b":
-                raise ValueError(f"valid must be booleans, got dtype {valid.dtype}")
-            if valid.ndim != 1:
-                raise ValueError(f"valid must have shape (T,), got {_describe(valid)}")
-            _check_frames("valid", valid, T)
-            self.valid = np.ascontiguousarray(valid)
-
-        if self.pose is not None:
-            self.pose = _real_array("pose", self.pose, "(T, 4, 4)", 3)
-            if self.pose.shape[1:] != (4, 4):
-                raise ValueError(f"pose must have shape (T, 4, 4), got {_describe(self.pose)}")
-            _check_frames("pose", self.pose, T)
-
-        if self.landmarks is not None:
-            self.landmarks = _real_array("landmarks", self.landmarks, "(T, L, 3)", 3)
-            if self.landmarks.shape[2] != 3:
-                raise ValueError("landmarks must have shape (T, L, 3), "
-                                 f"got {_describe(self.landmarks)}")
-            _check_frames("landmarks", self.landmarks, T)
-
-        if self.coefficients is not None:
-            self.coefficients = _real_array("coefficients", self.coefficients, "(T, K)", 2)
-            _check_frames("coefficients", self.coefficients, T)
-
-        if self.coefficient_names is not None:
-            names = self.coefficient_names
-            if isinstance(names, (str, bytes)) or not isinstance(names, (Sequence, np.ndarray)):
-                raise ValueError("coefficient_names must be a sequence of strings")
-            if not all(isinstance(n, str) for n in names):
-                raise ValueError("coefficient_names must all be strings")
-            names = tuple(str(n) for n in names)  # np.str_ -> str
-            if self.coefficients is None:
-                raise ValueError("coefficient_names given without coefficients")
-            K = self.coefficients.shape[1]
-            if len(names) != K:
-                raise ValueError(f"coefficient_names has {len(names)} names "
-                                 f"but coefficients have K = {K}")
-            if len(set(names)) != len(names):
-                dup = sorted({n for n in names if names.count(n) > 1})
-                raise ValueError(f"coefficient_names repeats {', '.join(dup)}")
-            self.coefficient_names = names
-
+        # one validator per field, in field order: the first problem found is the one reported
+        self.vertices = _check_vertices(self.vertices)
+        T, V, _ = self.vertices.shape
+        self.template = _check_template(self.template, V)
+        self.faces = _check_faces(self.faces, V)
+        self.fps = _check_fps(self.fps)
+        _check_units(self.units)
+        self.valid = _check_valid(self.valid, T)
+        self.pose = _per_frame_array("pose", self.pose, "(T, 4, 4)", 3, T, (4, 4))
+        self.landmarks = _per_frame_array("landmarks", self.landmarks, "(T, L, 3)", 3, T, (3,))
+        self.coefficients = _per_frame_array("coefficients", self.coefficients, "(T, K)", 2, T)
+        self.coefficient_names = _check_names(self.coefficient_names, self.coefficients)
         self.meta = _json_meta(self.meta)
 
     # ------------------------------------------------------------------------------ properties
