@@ -211,20 +211,3 @@ def points_in_polygon(points_xy: np.ndarray, poly_xy: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         xin = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
     return (cond & (x < xin)).sum(1) % 2 == 1
-
-
-def laplacian_modes(graph: csr_matrix, count: int) -> np.ndarray:
-    """The ``count`` smoothest non-constant eigenvectors of the mesh graph Laplacian, (V, count),
-    unit norm: a low-frequency basis for identity variation."""
-    adj = (graph > 0).astype(np.float64).toarray()
-    lap = np.diag(adj.sum(1)) - adj
-    _, vec = np.linalg.eigh(lap)
-    return vec[:, 1:count + 1]
-
-
-def triangle_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-triangle unit normals (F, 3) and areas (F,) of (…, V, 3) vertices."""
-    v0, v1, v2 = (vertices[..., faces[:, k], :] for k in range(3))
-    n = np.cross(v1 - v0, v2 - v0)
-    area = np.linalg.norm(n, axis=-1) / 2
-    return n / np.maximum(2 * area[..., None], 1e-30), area
