@@ -35,7 +35,7 @@ from __future__ import annotations
 import json
 import os
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path
+from stylespeaker.common.progress import Progress, report
 
 from .datasets import DatasetIndex, Sample, SequenceInfo
 from .inference import InferenceModel
@@ -55,8 +56,6 @@ from .network import StyleSpeaker
 SPLITS = ("test-a", "test-b", "val")
 """Splits :func:`evaluate` accepts (``val`` follows the Test-A protocol)."""
 
-#: progress(stage, done, total); stage ``"sequences"``.
-Progress = Callable[[str, int, int], None]
 
 
 # ─────────────────────────────────────── predictors ───────────────────────────────────────
@@ -352,12 +351,7 @@ def evaluate(model: StyleSpeaker | InferenceModel | Predictor, index: DatasetInd
             regions missing for a non-default face model.
         ValueError: a prediction of the wrong shape or with non-finite values.
     """
-    if isinstance(model, (StyleSpeaker, InferenceModel)):
-        predictor: Predictor = ModelPredictor(model, device, alpha=alpha, speakers=speakers)
-    elif isinstance(model, Predictor):
-        predictor = model
-    else:
-        raise TypeError(f"expected a StyleSpeaker or a Predictor, got {type(model).__name__}")
+    predictor = _as_predictor(model, device, alpha, speakers)
     if lip_region is None or upper_face_region is None:
         regions = default_regions(index)
         lip_region = regions["lips"] if lip_region is None else lip_region
@@ -378,21 +372,12 @@ def evaluate(model: StyleSpeaker | InferenceModel | Predictor, index: DatasetInd
         for done, (info, ref) in enumerate(plan, start=1):
             if ref.id not in ref_motion:
                 ref_motion[ref.id] = index.load(ref, rate).motion.astype(np.float32)
-            sample = index.load(info, rate)
-            pred = np.asarray(predictor.predict(_request(sample, ref.id, ref_motion[ref.id])))
-            if pred.ndim != 3 or pred.shape[1:] != sample.template.shape or pred.shape[0] < 1:
-                raise ValueError(f"{info.id}: prediction has shape {pred.shape}, expected "
-                                 f"(T, {sample.template.shape[0]}, 3)")
-            if not np.all(np.isfinite(pred)):
-                raise ValueError(f"{info.id}: prediction has non-finite values")
-            m = sequence_metrics(sample.motion, pred - sample.template[None],
-                                 lip=lip_region, upper_face=upper_face_region,
-                                 face=face_region, units=info.units)
+            m = _score(predictor, index.load(info, rate), ref.id, ref_motion[ref.id],
+                       lip_region, upper_face_region, face_region)
             scored.append(m)
             rows.append({"id": info.id, "subject": info.subject, "reference": ref.id,
                          **m.to_dict()})
-            if progress is not None:
-                progress("sequences", done, len(plan))
+            report(progress, "sequences", done, len(plan))
     finally:
         if net is not None:
             net.train(was_training)
@@ -404,6 +389,29 @@ def evaluate(model: StyleSpeaker | InferenceModel | Predictor, index: DatasetInd
         "metrics": {k: float(pooled[k]) for k in METRIC_KEYS},
         "per_sequence": rows,
     }
+
+
+def _as_predictor(model: StyleSpeaker | InferenceModel | Predictor, device: str | torch.device,
+                  alpha: float | None, speakers: list[str] | None) -> Predictor:
+    if isinstance(model, (StyleSpeaker, InferenceModel)):
+        return ModelPredictor(model, device, alpha=alpha, speakers=speakers)
+    if isinstance(model, Predictor):
+        return model
+    raise TypeError(f"expected a StyleSpeaker or a Predictor, got {type(model).__name__}")
+
+
+def _score(predictor: Predictor, sample: Sample, ref_id: str, ref_motion: NDArray[np.float32],
+           lip: ArrayLike, upper_face: ArrayLike, face: ArrayLike | None) -> SequenceMetrics:
+    """One sentence: the predictor's vertices, checked, scored against the ground truth."""
+    info = sample.info
+    pred = np.asarray(predictor.predict(_request(sample, ref_id, ref_motion)))
+    if pred.ndim != 3 or pred.shape[1:] != sample.template.shape or pred.shape[0] < 1:
+        raise ValueError(f"{info.id}: prediction has shape {pred.shape}, expected "
+                         f"(T, {sample.template.shape[0]}, 3)")
+    if not np.all(np.isfinite(pred)):
+        raise ValueError(f"{info.id}: prediction has non-finite values")
+    return sequence_metrics(sample.motion, pred - sample.template[None], lip=lip,
+                            upper_face=upper_face, face=face, units=info.units)
 
 
 def _request(sample: Sample, ref_id: str, ref_motion: NDArray[np.float32]) -> PredictionInput:
@@ -466,6 +474,6 @@ def write_metrics(result: Mapping[str, Any], path: str | os.PathLike[str],
 
 __all__ = [
     "SPLITS", "MeanMotionPredictor", "ModelPredictor", "PredictionInput", "Predictor",
-    "Progress", "ZeroMotionPredictor", "default_regions", "evaluate", "evaluation_plan",
+    "ZeroMotionPredictor", "default_regions", "evaluate", "evaluation_plan",
     "metrics_table_markdown", "read_region", "result_units", "write_metrics",
 ]
