@@ -7,6 +7,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--device", default="cpu",
+                     help="torch device the tests run models on: cpu (default), cuda, cuda:N")
+
+
+@pytest.fixture(scope="session")
+def device(request: pytest.FixtureRequest) -> str:
+    """The ``--device`` of this test run (default ``cpu``), checked once; tests pass it to
+    every API that takes a device, so the suite runs unchanged on a GPU when one is lent."""
+    from stylespeaker.common.device import resolve_device
+    from stylespeaker.common.errors import InputError
+
+    name = str(request.config.getoption("--device"))
+    try:
+        resolve_device(name)
+    except InputError as e:
+        pytest.exit(f"--device {name}: {e.problem}", returncode=4)
+    return name
 REAL = (ROOT / ".." / "shared" / "data" / "real").resolve()
 
 
@@ -38,12 +58,12 @@ def small_corpus(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def tiny_run(small_corpus, tmp_path_factory) -> Path:
+def tiny_run(small_corpus, tmp_path_factory, device) -> Path:
     """A training folder of :data:`TINY_TRAIN` on :func:`small_corpus` (``best/`` inside)."""
     from stylespeaker.model.train import TrainConfig, train
 
     run = tmp_path_factory.mktemp("run") / "tiny"
-    train(small_corpus, run, TrainConfig.from_dict(TINY_TRAIN), device="cpu")
+    train(small_corpus, run, TrainConfig.from_dict(TINY_TRAIN), device=device)
     return run
 
 

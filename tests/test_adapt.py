@@ -28,7 +28,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory, small_corpus, tiny_run):
+def world(tmp_path_factory, small_corpus, tiny_run, device):
     """(corpus dir, checkpoint dir, InferenceModel, two .npz references of speaker U01)."""
     from stylespeaker.model.corpus.layout import read_templates
 
@@ -48,7 +48,7 @@ def world(tmp_path_factory, small_corpus, tiny_run):
         p = tmp / f"{sent}.npz"
         seq.save(p)
         refs.append(p)
-    return data, ckpt, load_model(ckpt, "cpu"), refs
+    return data, ckpt, load_model(ckpt, device), refs
 
 
 @pytest.fixture(scope="module")
@@ -77,16 +77,16 @@ def test_extract_from_meshsequence(world, style, tmp_path):
     assert style.checkpoint.style_dim == 8 and style.checkpoint.primitives == 4
     np.testing.assert_allclose(style.template, seq.template, atol=1e-6)
     np.testing.assert_allclose(style.speaker_style, lm.speaker_style(seq.motion), atol=1e-6)
-    s = torch.as_tensor(style.speaker_style, dtype=torch.float32)[None]
+    s = torch.as_tensor(style.speaker_style, dtype=torch.float32, device=lm.device)[None]
     np.testing.assert_allclose(style.primitive_weights,
-                               lm.network.primitive_weights(s)[0].detach().numpy(), atol=1e-5)
+                               lm.network.primitive_weights(s)[0].detach().cpu().numpy(), atol=1e-5)
     assert style.sources[0].frames == seq.num_frames == style.sources[0].valid_frames
     out = style.save(tmp_path / "s.json")
     back = load_style(out)
     np.testing.assert_allclose(back.speaker_style, style.speaker_style)
     assert back.sources == style.sources and back.checkpoint == style.checkpoint
     # a path to a checkpoint works as well as an InferenceModel; in-memory sequences too
-    again = extract_style([seq], ckpt, device="cpu")
+    again = extract_style([seq], ckpt, device=lm.device)
     np.testing.assert_allclose(again.speaker_style, style.speaker_style, atol=1e-6)
 
 
@@ -123,9 +123,9 @@ def test_extract_windows_long_reference(world):
     assert T > 50
 
     def net(m: np.ndarray) -> np.ndarray:   # the extractor on one window, directly
-        x = torch.as_tensor(m, dtype=torch.float32)[None]
+        x = torch.as_tensor(m, dtype=torch.float32, device=lm.device)[None]
         with torch.no_grad():
-            return lm.network.speaker_style(x)[0].double().numpy()
+            return lm.network.speaker_style(x)[0].double().cpu().numpy()
 
     whole = lm.with_settings(reference_frames=10_000).speaker_style(motion)
     np.testing.assert_allclose(whole, net(motion), atol=1e-6)     # one window = one pass
@@ -235,14 +235,14 @@ def test_animate_too_short(world, style, tmp_path):
 
 
 @pytest.mark.real
-def test_animate_silence_is_a_still_face(real_dir, tmp_path):
+def test_animate_silence_is_a_still_face(real_dir, tmp_path, device):
     """Digital silence gives an almost still face (a small steady offset from the template),
     speech does not: measured with the shipped checkpoint (the one-epoch test model has not
     learnt to move yet), style from a real reference's zero style vector."""
     from stylespeaker.adapt.style_file import CheckpointRef, StyleFile
     from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 
-    im = load_model(shipped_checkpoint_dir(), "cpu")
+    im = load_model(shipped_checkpoint_dir(), device)
     c = im.checkpoint
     st = StyleFile(name="zero", checkpoint=CheckpointRef("default", c.sha256, c.config.style.d_s,
                                                          c.config.style.primitives),

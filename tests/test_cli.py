@@ -67,10 +67,27 @@ def test_render_writes_mp4(small_seq, tmp_path):
 
 
 def test_render_textured(small_seq, tmp_path):
-    out = tmp_path / "tex.mp4"
-    r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--size", "128",
-                            "--textured", "-q"])
-    assert r.exit_code == 0, r.output
+    """--textured puts the astronaut texture on the face: every frame written at the asked
+    size, the face visibly unlike the smooth-shaded render, and moving with the jaw."""
+    from stylespeaker.reconstruction.video import read_video
+
+    paths = {}
+    for mode in ("--textured", "--shaded"):
+        out = tmp_path / f"{mode[2:]}.mp4"
+        r = runner.invoke(app, ["render", str(small_seq), "-o", str(out), "--size", "128",
+                                mode, "-q"])
+        assert r.exit_code == 0, r.output
+        paths[mode] = out
+    tex, _ = read_video(paths["--textured"])
+    grey, _ = read_video(paths["--shaded"])
+    assert tex.shape == grey.shape == (12, 128, 128, 3)
+    bg = grey[0, 0, 0].astype(np.float32)
+    face = np.abs(grey[0].astype(np.float32) - bg).sum(-1) > 10   # pixels the face covers
+    assert 0.2 < face.mean() < 0.9
+    diff = np.abs(tex.astype(np.float32) - grey)[:, face].mean()
+    assert diff > 10, f"textured and shaded renders differ by only {diff:.1f} on the face"
+    # the jaw opens over the 12 frames: the textured face moves too
+    assert np.abs(tex[-1].astype(np.float32) - tex[0])[face].mean() > 2
 
 
 def test_render_missing_input(tmp_path):
@@ -209,7 +226,7 @@ def test_corpus_from_videos_errors(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_train_then_evaluate(tmp_path, small_corpus):
+def test_train_then_evaluate(tmp_path, small_corpus, device):
     import json
 
     from conftest import TINY_TRAIN
@@ -219,12 +236,12 @@ def test_train_then_evaluate(tmp_path, small_corpus):
     cfg.write_text(json.dumps(TINY_TRAIN))
     run = tmp_path / "run"
     r = runner.invoke(app, ["train", str(data), "-o", str(run), "--config", str(cfg), "-q",
-                            "--device", "cpu"])
+                            "--device", device])
     assert r.exit_code == 0, r.output
     assert (run / "best" / "model.safetensors").is_file()
     out = tmp_path / "m.json"
     r = runner.invoke(app, ["evaluate", str(data), "--checkpoint", str(run / "best"),
-                            "--split", "test-b", "--json", "-o", str(out), "--device", "cpu"])
+                            "--split", "test-b", "--json", "-o", str(out), "--device", device])
     assert r.exit_code == 0, r.output
     res = json.loads(r.stdout)
     assert res["split"] == "test-b" and res["n_sequences"] > 0
@@ -247,12 +264,12 @@ def test_evaluate_missing_checkpoint(tmp_path):
     assert "Traceback" not in r.output
 
 
-def test_extract_animate_inspect(tmp_path, real_dir, tiny_run):
+def test_extract_animate_inspect(tmp_path, real_dir, tiny_run, device):
     """The adaptation workflow end to end on real media with a tiny trained checkpoint."""
     import json
 
     run = tiny_run
-    ck = ["--checkpoint", str(run / "best"), "--device", "cpu", "-q"]
+    ck = ["--checkpoint", str(run / "best"), "--device", device, "-q"]
     clip = real_dir / "video" / "grid_swwp2s.mpg"
     style = tmp_path / "me.json"
     r = runner.invoke(app, ["extract-style", str(clip), "-o", str(style), "--name", "me", *ck])
@@ -269,7 +286,7 @@ def test_extract_animate_inspect(tmp_path, real_dir, tiny_run):
     assert np.allclose(seq.template, np.asarray(json.loads(style.read_text())["template"]),
                        atol=1e-5)
     r = runner.invoke(app, ["inspect", str(style), "--json", "--plot", str(tmp_path / "p.png"),
-                            "--checkpoint", str(run / "best"), "--device", "cpu"])
+                            "--checkpoint", str(run / "best"), "--device", device])
     assert r.exit_code == 0, r.output
     rows = json.loads(r.stdout)
     assert len(rows) == 1 and rows[0]["name"] == "me"

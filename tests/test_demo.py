@@ -93,17 +93,17 @@ def check_outputs(paths: dict[str, Path], out: Path) -> None:
     assert summary["wall_s"]["total"] > 0
 
 
-def test_run_demo_api(ckpt, tmp_path):
+def test_run_demo_api(ckpt, tmp_path, device):
     out = tmp_path / "demo"
     seen: set[str] = set()
-    paths = run_demo(out, checkpoint=ckpt, device="cpu",
+    paths = run_demo(out, checkpoint=ckpt, device=device,
                      progress=lambda stage, done, total: seen.add(stage), **SHORT)
     check_outputs(paths, out)
     assert {"examples", "landmarks", "windows", "render", "inspect"} <= seen
     # an existing output folder is refused before any work; nothing is touched
     before = {p: p.stat().st_mtime_ns for p in paths.values()}
     with pytest.raises(InputError) as e:
-        run_demo(out, checkpoint=ckpt, device="cpu", **SHORT)
+        run_demo(out, checkpoint=ckpt, device=device, **SHORT)
     assert e.value.path == os.fspath(out) and "--force" in e.value.problem
     assert {p: p.stat().st_mtime_ns for p in paths.values()} == before
 
@@ -132,12 +132,12 @@ def test_make_speech_whole_sentences(tmp_path):
         make_speech(wav, seconds=9.0)
 
 
-def test_cli_demo(ckpt, tmp_path, monkeypatch):
+def test_cli_demo(ckpt, tmp_path, monkeypatch, device):
     # the CLI calls adapt.demo.run_demo; keep the media short for the test
     monkeypatch.setattr(demo_mod, "run_demo", functools.partial(run_demo, **SHORT))
     out = tmp_path / "cli_demo"
     r = runner.invoke(app, ["demo", "-o", str(out), "--checkpoint", str(ckpt),
-                            "--device", "cpu"])
+                            "--device", device])
     assert r.exit_code == 0, r.output
     lines = r.stdout.strip().splitlines()
     printed = dict(ln.split(": ", 1) for ln in lines[-len(EXPECTED):])
@@ -151,7 +151,7 @@ def test_cli_demo(ckpt, tmp_path, monkeypatch):
     assert err == [f"error: {out}: output exists (use --force to overwrite)"]
     # --force overwrites, --quiet prints nothing
     r = runner.invoke(app, ["demo", "-o", str(out), "--checkpoint", str(ckpt), "--device",
-                            "cpu", "--force", "-q"])
+                            device, "--force", "-q"])
     assert r.exit_code == 0, r.output
     assert r.stdout == ""
 

@@ -261,13 +261,13 @@ def test_seen_speaker_without_training_sentence(tmp_path: Path) -> None:
         E.evaluation_plan(open_dataset(ix.root, "biwi"), "test-a")
 
 
-def test_tiny_model_on_biwi_layout(tmp_path: Path) -> None:
+def test_tiny_model_on_biwi_layout(tmp_path: Path, device: str) -> None:
     ix = biwi(tmp_path / "biwi")
     with pytest.raises(InputError, match="fps"):
         E.evaluate(tiny_model(num_vertices=NV), ix, "test-b", **REGIONS)
     model = tiny_model(num_vertices=NV)
     model.config.mesh.fps = 25.0
-    r = E.evaluate(model, ix, "test-b", device="cpu", **REGIONS)
+    r = E.evaluate(model, ix, "test-b", device=device, **REGIONS)
     check_contract(r, "test-b", 3)
     assert r["checkpoint"] == "stylespeaker"
     assert all(row["frames_pred"] == 12 for row in r["per_sequence"])

@@ -58,9 +58,9 @@ def _animate_like_evaluate(im: InferenceModel, index, split: str) -> dict[str, d
 
 
 @pytest.mark.parametrize("split", ["test-a", "test-b"])
-def test_evaluate_equals_animate(small_corpus, tiny_run, split):
+def test_evaluate_equals_animate(small_corpus, tiny_run, split, device):
     index = open_dataset(small_corpus)
-    im = InferenceModel.load(tiny_run / "best", "cpu")
+    im = InferenceModel.load(tiny_run / "best", device)
     result = evaluate(im, index, split)
     by_hand = _animate_like_evaluate(im, index, split)
     assert [r["id"] for r in result["per_sequence"]] == list(by_hand)
@@ -71,11 +71,11 @@ def test_evaluate_equals_animate(small_corpus, tiny_run, split):
             assert row[k] == pytest.approx(want[k], rel=1e-9, abs=1e-12), (row["id"], k)
 
 
-def test_alpha_comes_from_the_checkpoint(small_corpus, tiny_run, tmp_path):
+def test_alpha_comes_from_the_checkpoint(small_corpus, tiny_run, tmp_path, device):
     """A checkpoint trained with another α is evaluated and animated with that α."""
     index = open_dataset(small_corpus)
-    base = InferenceModel.load(tiny_run / "best", "cpu")
-    other = InferenceModel.load(_with_alpha(tiny_run / "best", 5.0, tmp_path / "a5"), "cpu")
+    base = InferenceModel.load(tiny_run / "best", device)
+    other = InferenceModel.load(_with_alpha(tiny_run / "best", 5.0, tmp_path / "a5"), device)
     assert base.settings.alpha == pytest.approx(0.1) and other.settings.alpha == 5.0
     r_other = evaluate(other, index, "test-b")
     by_hand = _animate_like_evaluate(other, index, "test-b")
@@ -90,8 +90,8 @@ def test_alpha_comes_from_the_checkpoint(small_corpus, tiny_run, tmp_path):
     assert evaluate(other, index, "test-b", alpha=0.1)["metrics"] == r_base["metrics"]
 
 
-def test_settings_defaults_and_overrides(tiny_run):
-    im = InferenceModel.load(tiny_run / "best", "cpu")
+def test_settings_defaults_and_overrides(tiny_run, device):
+    im = InferenceModel.load(tiny_run / "best", device)
     cfg = im.config
     assert im.settings == InferenceSettings(alpha=cfg.style.alpha,
                                             window_s=cfg.inference.window_s,
@@ -124,11 +124,11 @@ def test_windows_and_crossfade_sum_to_one():
     np.testing.assert_allclose(total, 1.0, atol=1e-12)
 
 
-def test_long_audio_is_generated_in_windows(small_corpus, tiny_run):
+def test_long_audio_is_generated_in_windows(small_corpus, tiny_run, device):
     """Audio longer than ``window_s`` runs window by window (reported as progress), and the
     result differs from one pass (the seam behaviour itself: tests/test_long_audio.py)."""
     index = open_dataset(small_corpus)
-    im = InferenceModel.load(tiny_run / "best", "cpu")
+    im = InferenceModel.load(tiny_run / "best", device)
     info = index.split("test-b")[0]
     s = index.load(info, im.sample_rate)
     style = im.speaker_style(s.motion)

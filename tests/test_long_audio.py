@@ -48,7 +48,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 
 @pytest.fixture(scope="module")
-def model_and_style(request, small_corpus):
+def model_and_style(request, small_corpus, device):
     """(InferenceModel, StyleFile): the shipped checkpoint if any, else the tiny fixture one;
     style from speaker U01's first corpus sentence."""
     from stylespeaker.model.corpus.layout import read_templates
@@ -58,7 +58,7 @@ def model_and_style(request, small_corpus):
         ckpt = shipped
     else:
         ckpt = request.getfixturevalue("tiny_run") / "best"
-    lm = load_model(ckpt, "cpu")
+    lm = load_model(ckpt, device)
     templates = read_templates(small_corpus / "templates.pkl")
     ref = MeshSequence.from_faceformer_npy(
         small_corpus / "vertices_npy" / "U01_sentence01.npy",

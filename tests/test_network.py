@@ -154,9 +154,13 @@ class TestDecoding:
 
     @pytest.mark.parametrize("feedback", ["none", "motion"])
     def test_teacher_forcing_on_own_output_equals_generation(self, feedback: str) -> None:
-        """The parallel (training) path fed the generated motion reproduces it: one network."""
+        """The training path (one causal pass, teacher-forced) fed the motion that frame-by-
+        frame cached generation produced reproduces it: training and inference are one
+        function. (With feedback "none" the parallel generate() would be the training pass
+        itself, so the stepped, KV-cached loop is the one compared.)"""
         model, b = make_model(feedback=feedback), batch([30, 22], [10, 12])
-        g = gen(model, b)
+        g = gen(model, b, use_cache=True, parallel=False)
+        assert g.displacement.abs().max() > 0.01
         tf = model(b["audio"], b["template"], b["reference"], target_motion=g.displacement,
                    audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
                    reference_lengths=b["reference_lengths"])
