@@ -32,7 +32,6 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -43,7 +42,7 @@ import torch
 from stylespeaker.adapt.extract import load_model
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path
-from stylespeaker.common.progress import Progress, report
+from stylespeaker.common.progress import Progress, report, stage_counter
 from stylespeaker.model.checkpoint import default_checkpoint
 from stylespeaker.model.inference import CheckpointLike, InferenceModel
 
@@ -108,13 +107,6 @@ def make_speech(out_wav: str | os.PathLike[str], seconds: float = SPEECH_S,
     with atomic_path(out_wav, force) as tmp:
         sf.write(tmp, audio, utt.sample_rate, subtype="PCM_16", format="WAV")
     return Path(out_wav), " ".join(chosen), len(audio) / utt.sample_rate
-
-
-def _stage(progress: Progress | None, stage: str) -> Callable[[int, int], None] | None:
-    """A ``cb(done, total)`` that reports ``progress(stage, done, total)``."""
-    if progress is None:
-        return None
-    return lambda done, total: progress(stage, done, total)
 
 
 def _check_options(reference_s: float, speech_s: float, size: int) -> None:
@@ -218,11 +210,11 @@ class _Demo:
             kwargs.update(uv=fm.arrays.uv, texture=astronaut_texture())
         self.paths["video"] = render_mesh_sequence(
             seq, self.out / "animation.mp4", audio=wav, size=int(size), force=self.force,
-            device=self.im.device, progress=_stage(self.progress, "render"), **kwargs)
+            device=self.im.device, progress=stage_counter(self.progress, "render"), **kwargs)
         self.lap("render")
         if glb:
             self.paths["glb"] = export(seq, self.out / "animation.glb", force=self.force,
-                                       progress=_stage(self.progress, "export"))
+                                       progress=stage_counter(self.progress, "export"))
             self.lap("glb")
         self.facts.update(animation={"frames": int(seq.num_frames), "fps": float(seq.fps),
                                      "alpha": float(seq.meta["alpha"]), "warnings": warnings})

@@ -30,7 +30,7 @@ import json
 import logging
 import os
 import struct
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +39,7 @@ import numpy as np
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path, check_output
+from stylespeaker.common.progress import Counter
 
 from ..reconstruction.mesh_sequence import MeshSequence
 
@@ -88,7 +89,6 @@ _FLOAT, _USHORT, _UINT = 5126, 5123, 5125
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 _TRIANGLES = 4
 
-ProgressFn = Callable[[int, int], None]
 AudioInput = Any  # a path, or (samples, sample_rate): see reconstruction.video_writer
 
 
@@ -519,7 +519,7 @@ def resolve_format(out: str | os.PathLike[str], fmt: str | None = None) -> str:
 
 def export(seq: MeshSequence, out: str | os.PathLike[str], fmt: str | None = None, *,
            audio: AudioInput | None = None, force: bool = False, face_model: Any = None,
-           progress: ProgressFn | None = None, size: int | tuple[int, int] = 512) -> Path:
+           progress: Counter | None = None, size: int | tuple[int, int] = 512) -> Path:
     """Write ``seq`` to ``out`` in one of :data:`FORMATS`.
 
     Args:

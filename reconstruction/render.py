@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,7 @@ import torch
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import check_output
+from stylespeaker.common.progress import Counter
 
 from .video_writer import AudioInput, Mp4Writer
 
@@ -864,7 +865,7 @@ def render_sequence(vertices: ArrayLike, faces: ArrayLike, fps: float,
                     uv: ArrayLike | None = None, texture: ArrayLike | None = None,
                     camera: Camera | None = None, light: Light | Sequence[Light] | None = None,
                     poses: Any = None, size: int | tuple[int, int] = 512, force: bool = False,
-                    progress: Callable[[int, int], None] | None = None,
+                    progress: Counter | None = None,
                     vertex_colors: ArrayLike | None = None, color: RGB = DEFAULT_COLOR,
                     background: RGB = DEFAULT_BACKGROUND, supersample: int = 1,
                     cull_backfaces: bool = False, chunk: int = 8, crf: int = 18,
