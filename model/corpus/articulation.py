@@ -290,6 +290,101 @@ def _brow_raises(rng: np.random.Generator, t: np.ndarray, seg: _Segments, style:
     return (shape * amp[:, None]).max(0)
 
 
+class _RigCurves:
+    """(T, K) rig weights assembled by shape name; names the output lacks are skipped.
+
+    ``put_pair`` writes a Left/Right pair with the style's lip asymmetry (Left × (1 + a),
+    Right × (1 − a)).
+    """
+
+    def __init__(self, names: Sequence[str], frames: int, asymmetry: float) -> None:
+        self.col = {n: i for i, n in enumerate(names)}
+        self.c = np.zeros((frames, len(names)))
+        self.side = {"Left": 1.0 + asymmetry, "Right": 1.0 - asymmetry}
+
+    def put(self, name: str, value: np.ndarray | float) -> None:
+        if name in self.col:
+            self.c[:, self.col[name]] += value
+
+    def put_pair(self, stem: str, value: np.ndarray | float) -> None:
+        for s, g in self.side.items():
+            self.put(stem + s, np.asarray(value) * g)
+
+
+def _with_rest(seg: _Segments, duration_s: float, lead: float,
+               style: SpeakerStyle) -> _Segments:
+    """``seg`` plus rest segments before the first and after the last phone, so the mouth
+    closes at the ends (the blend relaxes to the rest shape there, not to the last phone)."""
+    if not len(seg.start):
+        return seg
+    lo, hi = float(seg.start.min()), float(seg.end.max())
+    pad = _segments([PhoneSegment("_", lo - 1.0, lo, False, -1),
+                     PhoneSegment("_", hi, max(hi, duration_s + lead) + 1.0, False, -1)],
+                    "espeak", style)
+    return _Segments(*(np.concatenate([a, b]) for a, b in
+                       zip(vars(seg).values(), vars(pad).values(), strict=True)))
+
+
+def _activity(seg: _Segments, t: np.ndarray, lead: float, fps: float) -> np.ndarray:
+    """(T,) smoothed speech activity 0..1 at visual times ``t`` (drives the corner habit)."""
+    speaking = np.zeros(len(t))
+    for s0, s1 in zip(seg.start[seg.speech] - lead, seg.end[seg.speech] - lead, strict=True):
+        speaking[(t >= s0) & (t < s1)] = 1.0
+    return np.clip(gaussian_filter1d(speaking, max(ACTIVITY_SIGMA_S * fps, 0.5)), 0, 1)
+
+
+def _put_mouth(rig: _RigCurves, features: np.ndarray, style: SpeakerStyle,
+               condition: SpeechCondition, activity: np.ndarray, noise: np.ndarray) -> None:
+    """Features (T, P) → jaw, lip and mouth-corner weights, plus the brow bias."""
+    jaw_f, round_f, spread_f, labio_f = features.T
+    jaw = jaw_f * style.jaw_gain * condition.jaw_scale()
+    lip = style.lip_gain * condition.lip_scale()
+    rnd = round_f * lip * style.rounding_gain
+    spr = spread_f * lip * style.spread_gain
+    rig.put("jawOpen", JAW_SCALE * jaw + noise[:, 0])
+    rig.put("mouthPucker", 0.7 * rnd + noise[:, 1])
+    rig.put("mouthFunnel", 0.35 * rnd)
+    rig.put_pair("mouthStretch", 0.5 * spr + noise[:, 2])
+    rig.put_pair("mouthSmile", 0.15 * spr + max(style.smile_bias, 0.0))
+    rig.put_pair("mouthFrown", max(-style.smile_bias, 0.0))
+    rig.put_pair("mouthDimple", style.corner_pull * style.expressiveness * activity)
+    # Lips part a little beyond the jaw on open and spread vowels; f/v raise the upper lip a
+    # touch and tuck the lower lip up and back under the upper teeth (no lower-lip drop).
+    rig.put_pair("mouthUpperUp", 0.12 * spr + 0.06 * jaw_f * lip + 0.15 * labio_f)
+    rig.put_pair("mouthLowerDown", (0.2 * spr + 0.25 * jaw_f * lip) * (1.0 - labio_f))
+    rig.put("mouthRollLower", 0.65 * labio_f)
+    if style.brow_bias >= 0:
+        rig.put("browInnerUp", style.brow_bias)
+    else:
+        rig.put_pair("browDown", -style.brow_bias)
+
+
+def _put_brows_and_blinks(rig: _RigCurves, rng: np.random.Generator, t: np.ndarray,
+                          seg: _Segments, style: SpeakerStyle, condition: SpeechCondition,
+                          lead: float, noise: np.ndarray, fps: float) -> None:
+    """Brow raises on stressed vowels and blinks (draws from ``rng`` in that order)."""
+    a = style.lip_asymmetry
+    brow = _brow_raises(rng, t, seg, style, condition, lead) + noise[:, 3]
+    rig.put("browInnerUp", brow * style.brow_inner_ratio)
+    outer = brow * (1.0 - style.brow_inner_ratio)
+    rig.put("browOuterUpLeft", outer * (1.0 + 0.5 * a))  # brows share half the lip asymmetry
+    rig.put("browOuterUpRight", outer * (1.0 - 0.5 * a))
+    blink = _blinks(rng, t, style, len(t) / fps)
+    rig.put("eyeBlinkLeft", blink)
+    rig.put("eyeBlinkRight", blink)
+
+
+def _shape_bounds(names: Sequence[str], face_model: Any) -> np.ndarray:
+    """(K, 2) [lower, upper] of each output shape: the face model's bounds, else [0, 1]."""
+    bounds = np.tile([0.0, 1.0], (len(names), 1))
+    if face_model is not None:
+        b_index = {nm: i for i, nm in enumerate(face_model.shape_names)}
+        for k, nm in enumerate(names):
+            if nm in b_index:
+                bounds[k] = face_model.arrays.shape_bounds[b_index[nm]]
+    return bounds
+
+
 def articulate(phonemes: Sequence[PhoneSegment], style: SpeakerStyle,
                condition: SpeechCondition | None = None, *, fps: float = 30.0,
                duration_s: float | None = None,
@@ -328,7 +423,6 @@ def articulate(phonemes: Sequence[PhoneSegment], style: SpeakerStyle,
         rng = np.random.default_rng(0 if rng is None else rng)
     names = tuple(face_model_shape_names or (
         face_model.shape_names if face_model is not None else _default_shape_names()))
-    col = {n: i for i, n in enumerate(names)}
     seg = _segments(phonemes, alphabet, style)
     if duration_s is None:
         if len(seg.end) == 0:
@@ -337,81 +431,19 @@ def articulate(phonemes: Sequence[PhoneSegment], style: SpeakerStyle,
     n = frame_count(duration_s, fps)
     t = np.arange(n) / fps  # visual time of each frame
     lead = style.lead_ms / 1000.0
-    ta = t + lead  # the audio time each frame shows
-
-    # Rest before the first and after the last phone, so the mouth closes at the ends.
-    if len(seg.start):
-        lo, hi = float(seg.start.min()), float(seg.end.max())
-        pad = _segments([PhoneSegment("_", lo - 1.0, lo, False, -1),
-                         PhoneSegment("_", hi, max(hi, duration_s + lead) + 1.0, False, -1)],
-                        "espeak", style)
-        blend_seg = _Segments(*(np.concatenate([a, b]) for a, b in
-                                zip(vars(seg).values(), vars(pad).values(), strict=True)))
-    else:
-        blend_seg = seg
-    f = _blend(ta, blend_seg, style)
-    jaw_f, round_f, spread_f, labio_f = f.T
-
-    jaw = jaw_f * style.jaw_gain * condition.jaw_scale()
-    lip = style.lip_gain * condition.lip_scale()
-    rnd = round_f * lip * style.rounding_gain
-    spr = spread_f * lip * style.spread_gain
-    a = style.lip_asymmetry
-    side = {"Left": 1.0 + a, "Right": 1.0 - a}
-
-    c = np.zeros((n, len(names)))
-
-    def put(name: str, value: np.ndarray | float) -> None:
-        if name in col:
-            c[:, col[name]] += value
-
-    def put_pair(stem: str, value: np.ndarray | float) -> None:
-        for s, g in side.items():
-            put(stem + s, np.asarray(value) * g)
-
-    # Speech activity (smoothed) drives the corner habit; noise adds slow life to the face.
-    speaking = np.zeros(n)
-    for s0, s1 in zip(seg.start[seg.speech] - lead, seg.end[seg.speech] - lead, strict=True):
-        speaking[(t >= s0) & (t < s1)] = 1.0
-    activity = np.clip(gaussian_filter1d(speaking, max(ACTIVITY_SIGMA_S * fps, 0.5)), 0, 1)
+    # t + lead: the audio time each frame shows
+    features = _blend(t + lead, _with_rest(seg, duration_s, lead, style), style)
+    rig = _RigCurves(names, n, style.lip_asymmetry)
+    activity = _activity(seg, t, lead, fps)
+    # rng order (part of the seed contract): noise, brow raises, blinks
     noise = _smooth_noise(rng, n, 5, fps) * style.noise_amp
-
-    put("jawOpen", JAW_SCALE * jaw + noise[:, 0])
-    put("mouthPucker", 0.7 * rnd + noise[:, 1])
-    put("mouthFunnel", 0.35 * rnd)
-    put_pair("mouthStretch", 0.5 * spr + noise[:, 2])
-    put_pair("mouthSmile", 0.15 * spr + max(style.smile_bias, 0.0))
-    put_pair("mouthFrown", max(-style.smile_bias, 0.0))
-    put_pair("mouthDimple", style.corner_pull * style.expressiveness * activity)
-    # Lips part a little beyond the jaw on open and spread vowels; f/v raise the upper lip a
-    # touch and tuck the lower lip up and back under the upper teeth (no lower-lip drop).
-    put_pair("mouthUpperUp", 0.12 * spr + 0.06 * jaw_f * lip + 0.15 * labio_f)
-    put_pair("mouthLowerDown", (0.2 * spr + 0.25 * jaw_f * lip) * (1.0 - labio_f))
-    put("mouthRollLower", 0.65 * labio_f)
-    if style.brow_bias >= 0:
-        put("browInnerUp", style.brow_bias)
-    else:
-        put_pair("browDown", -style.brow_bias)
-    bounds = np.tile([0.0, 1.0], (len(names), 1))
-    if face_model is not None:
-        b_index = {nm: i for i, nm in enumerate(face_model.shape_names)}
-        for k, nm in enumerate(names):
-            if nm in b_index:
-                bounds[k] = face_model.arrays.shape_bounds[b_index[nm]]
-    c = np.clip(c, bounds[:, 0], bounds[:, 1])
-
-    _close_lips(c, col, t, seg, style, lead, fps, lip_geometry(names, style.identity,
-                                                               face_model))
-
-    brow = _brow_raises(rng, t, seg, style, condition, lead) + noise[:, 3]
-    put("browInnerUp", brow * style.brow_inner_ratio)
-    outer = brow * (1.0 - style.brow_inner_ratio)
-    put("browOuterUpLeft", outer * (1.0 + 0.5 * a))  # brows share half the lip asymmetry
-    put("browOuterUpRight", outer * (1.0 - 0.5 * a))
-    blink = _blinks(rng, t, style, n / fps)
-    put("eyeBlinkLeft", blink)
-    put("eyeBlinkRight", blink)
-    return np.clip(c, bounds[:, 0], bounds[:, 1]).astype(np.float32)
+    _put_mouth(rig, features, style, condition, activity, noise)
+    bounds = _shape_bounds(names, face_model)
+    rig.c = np.clip(rig.c, bounds[:, 0], bounds[:, 1])
+    _close_lips(rig.c, rig.col, t, seg, style, lead, fps,
+                lip_geometry(names, style.identity, face_model))
+    _put_brows_and_blinks(rig, rng, t, seg, style, condition, lead, noise, fps)
+    return np.clip(rig.c, bounds[:, 0], bounds[:, 1]).astype(np.float32)
 
 
 def _close_lips(c: np.ndarray, col: dict[str, int], t: np.ndarray, seg: _Segments,

@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -128,6 +128,56 @@ def _check_counts(speakers: int, unseen: int, sentences: int, fps: float) -> Non
         raise InputError("<fps>", f"fps must be a positive number, got {fps!r}")
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """What every speaker and utterance of one :func:`synth_corpus` call shares."""
+
+    seed: int
+    fps: float
+    sentences: int
+    counts: tuple[int, int, int]  # train / val / test-a sentences of a seen speaker
+    voices: str  # "speaker" or "utterance"
+    augment: bool
+    voice_names: list[str]
+    fm: Any  # float64 face model: templates and vertices
+    fm32: Any  # float32 face model: identity std, lip geometry, faces
+    tts: Any  # the tts module (imported only once the arguments are checked)
+
+    def rng(self, *key: int) -> np.random.Generator:
+        """The generator of one stream (1: a speaker, 2: an utterance, 3: its own voice)."""
+        return np.random.default_rng([self.seed % 2**63, *key])
+
+    def split(self, seen: bool, j: int) -> str:
+        """The split of sentence ``j`` (sentence order: train, then val, then test-a)."""
+        if not seen:
+            return "test-b"
+        n_train, n_val, _ = self.counts
+        return "train" if j < n_train else "val" if j < n_train + n_val else "test-a"
+
+
+@dataclass
+class _Collected:
+    """Metadata gathered while writing: splits, per-speaker and per-utterance records."""
+
+    splits: dict[str, list[str]] = field(default_factory=lambda: {s: [] for s in L.SPLITS})
+    speakers: dict[str, Any] = field(default_factory=dict)
+    utterances: dict[str, Any] = field(default_factory=dict)
+    templates: dict[str, np.ndarray] = field(default_factory=dict)  # subject → (V, 3) float32
+
+
+def _counter(progress: Progress | None, total: int) -> Callable[[], None]:
+    """A callable that counts finished utterances and reports them to ``progress``."""
+    done = 0
+
+    def step() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress("utterances", done, total)
+
+    return step
+
+
 def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int = 8,
                  sentences: int = 40, seed: int = 0, small: bool = False, fps: float = 30.0,
                  augment: bool = False, force: bool = False,
@@ -165,80 +215,88 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
     _check_counts(speakers, unseen, sentences, fps)
     if voices not in ("speaker", "utterance"):
         raise InputError("--voices", f"must be speaker or utterance, got {voices!r}")
-    n_train, n_val, n_test = split_counts(int(sentences))
+    counts = split_counts(int(sentences))
     out = check_output(outdir, force)
     from . import tts  # raises TTSUnavailableError (an InputError) without the extra
 
-    voice_names = tts.list_voices("en")
-    fm = load_face_model(dtype=torch.float64)
-    fm32 = load_face_model()
+    plan = _Plan(seed=int(seed), fps=float(fps), sentences=int(sentences), counts=counts,
+                 voices=voices, augment=augment, voice_names=tts.list_voices("en"),
+                 fm=load_face_model(dtype=torch.float64), fm32=load_face_model(), tts=tts)
     seen_names, unseen_names = speaker_names(int(speakers), int(unseen))
-    total = (len(seen_names) + len(unseen_names)) * int(sentences)
-    done = 0
-    splits: dict[str, list[str]] = {s: [] for s in L.SPLITS}
-    speakers_meta: dict[str, Any] = {}
-    utterances: dict[str, Any] = {}
-    templates: dict[str, np.ndarray] = {}
+    step = _counter(progress, (len(seen_names) + len(unseen_names)) * plan.sentences)
+    got = _Collected()
     with atomic_dir(out, force) as tmp:
         for d in (L.WAV_DIR, L.VERTICES_DIR, L.PHONEMES_DIR, L.COEFFICIENTS_DIR):
             (tmp / d).mkdir()
         for k, subject in enumerate(seen_names + unseen_names):
-            seen = k < len(seen_names)
-            srng = np.random.default_rng([int(seed) % 2**63, 1, k])
-            style = sample_style(srng, identity_std=fm32.arrays.identity_std)
-            voice = _voice_for(srng, voice_names)
-            ident = torch.tensor(style.identity, dtype=torch.float64)
-            template = fm.neutral(ident)  # (V, 3) float64 metres
-            templates[subject] = template.numpy().astype(np.float32)
-            texts = make_sentences(int(sentences), seed=int(seed) * 1_000_003 + k)
-            speakers_meta[subject] = {"seen": seen, "index": k, "style": style.to_dict(),
-                                      "voice": voice if voices == "speaker" else None}
-            coeff_list: list[np.ndarray] = []
-            ids: list[str] = []
-            for j, text in enumerate(texts):
-                sid = L.sequence_id(subject, sentence_name(j, int(sentences)))
-                urng = np.random.default_rng([int(seed) % 2**63, 2, k, j])
-                cond = sample_condition(urng)
-                if voices == "utterance":  # own generator: the other draws stay as they are
-                    voice = _voice_for(np.random.default_rng([int(seed) % 2**63, 3, k, j]),
-                                       voice_names)
-                params = tts.VoiceParams(
-                    voice=voice["voice"], variant=voice["variant"],
-                    rate_wpm=int(round(BASE_RATE_WPM * cond.rate)), pitch=voice["pitch"],
-                    pitch_range=voice["pitch_range"],
-                    volume=int(round(BASE_VOLUME * 10 ** (cond.loudness_db / 20.0))))
-                espeak_seed = int(urng.integers(2**31 - 1))
-                utt = tts.synthesize(text, params, seed=espeak_seed)
-                coeffs = articulate(utt.phonemes, style, cond, fps=float(fps),
-                                    duration_s=utt.duration_s, rng=urng, face_model=fm32)
-                audio, applied = utt.audio, None
-                if augment:
-                    audio, applied = augment_audio(audio, utt.sample_rate, urng)
-                L.write_wav(tmp / L.WAV_DIR / f"{sid}.wav", audio, utt.sample_rate)
-                L.write_json(tmp / L.PHONEMES_DIR / f"{sid}.json", _phones_json(utt))
-                coeff_list.append(coeffs)
-                ids.append(sid)
-                if seen:
-                    split = "train" if j < n_train else "val" if j < n_train + n_val \
-                        else "test-a"
-                else:
-                    split = "test-b"
-                splits[split].append(sid)
-                utterances[sid] = _utterance_meta(subject, j, int(sentences), split, text, cond,
-                                                  params, coeffs.shape[0], utt.duration_s,
-                                                  applied)
-                utterances[sid]["espeak_seed"] = espeak_seed
-                done += 1
-                if progress is not None:
-                    progress("utterances", done, total)
-            _write_vertices(tmp, fm, template, ids, coeff_list)
-        L.write_templates(tmp / L.TEMPLATES, templates)
-        L.write_faces(tmp, fm32.faces, fm32.arrays.template)
-        meta = _metadata(seed, fps, fm32, int(speakers), int(unseen), int(sentences), small,
-                         augment, seen_names, unseen_names, (n_train, n_val, n_test), splits,
-                         speakers_meta, utterances)
+            _synth_speaker(tmp, plan, got, k, subject, k < len(seen_names), step)
+        L.write_templates(tmp / L.TEMPLATES, got.templates)
+        L.write_faces(tmp, plan.fm32.faces, plan.fm32.arrays.template)
+        meta = _metadata(seed, fps, plan.fm32, int(speakers), int(unseen), plan.sentences,
+                         small, augment, seen_names, unseen_names, counts, got.splits,
+                         got.speakers, got.utterances)
         L.write_json(tmp / L.METADATA, meta)
     return out
+
+
+def _synth_speaker(tmp: Path, plan: _Plan, got: _Collected, k: int, subject: str, seen: bool,
+                   step: Callable[[], None]) -> None:
+    """Speaker ``k``: style, voice and template from its own generator, then its sentences
+    (each written as it is made; the vertices in one batch at the end)."""
+    srng = plan.rng(1, k)
+    style = sample_style(srng, identity_std=plan.fm32.arrays.identity_std)
+    voice = _voice_for(srng, plan.voice_names)
+    ident = torch.tensor(style.identity, dtype=torch.float64)
+    template = plan.fm.neutral(ident)  # (V, 3) float64 metres
+    got.templates[subject] = template.numpy().astype(np.float32)
+    texts = make_sentences(plan.sentences, seed=plan.seed * 1_000_003 + k)
+    got.speakers[subject] = {"seen": seen, "index": k, "style": style.to_dict(),
+                             "voice": voice if plan.voices == "speaker" else None}
+    coeff_list: list[np.ndarray] = []
+    ids: list[str] = []
+    for j, text in enumerate(texts):
+        sid = L.sequence_id(subject, sentence_name(j, plan.sentences))
+        split = plan.split(seen, j)
+        coeffs, got.utterances[sid] = _synth_utterance(tmp, plan, k, j, sid, subject, split,
+                                                       text, style, voice)
+        coeff_list.append(coeffs)
+        ids.append(sid)
+        got.splits[split].append(sid)
+        step()
+    _write_vertices(tmp, plan.fm, template, ids, coeff_list)
+
+
+def _synth_utterance(tmp: Path, plan: _Plan, k: int, j: int, sid: str, subject: str,
+                     split: str, text: str, style: SpeakerStyle, voice: dict[str, Any]
+                     ) -> tuple[np.ndarray, dict[str, Any]]:
+    """Sentence ``j`` of speaker ``k``: condition, speech, rig curves, (augmented) audio.
+
+    Writes its wav and phoneme JSON; returns (coefficients (T, K) float32, its metadata).
+    Draws from the utterance's generator in this order: condition, espeak seed,
+    articulation, augmentation.
+    """
+    urng = plan.rng(2, k, j)
+    cond = sample_condition(urng)
+    if plan.voices == "utterance":  # own generator: the other draws stay as they are
+        voice = _voice_for(plan.rng(3, k, j), plan.voice_names)
+    params = plan.tts.VoiceParams(
+        voice=voice["voice"], variant=voice["variant"],
+        rate_wpm=int(round(BASE_RATE_WPM * cond.rate)), pitch=voice["pitch"],
+        pitch_range=voice["pitch_range"],
+        volume=int(round(BASE_VOLUME * 10 ** (cond.loudness_db / 20.0))))
+    espeak_seed = int(urng.integers(2**31 - 1))
+    utt = plan.tts.synthesize(text, params, seed=espeak_seed)
+    coeffs = articulate(utt.phonemes, style, cond, fps=plan.fps, duration_s=utt.duration_s,
+                        rng=urng, face_model=plan.fm32)
+    audio, applied = utt.audio, None
+    if plan.augment:
+        audio, applied = augment_audio(audio, utt.sample_rate, urng)
+    L.write_wav(tmp / L.WAV_DIR / f"{sid}.wav", audio, utt.sample_rate)
+    L.write_json(tmp / L.PHONEMES_DIR / f"{sid}.json", _phones_json(utt))
+    meta = _utterance_meta(subject, j, plan.sentences, split, text, cond, params,
+                           coeffs.shape[0], utt.duration_s, applied)
+    meta["espeak_seed"] = espeak_seed
+    return coeffs, meta
 
 
 def _write_vertices(folder: Path, fm: Any, template: torch.Tensor, ids: list[str],
