@@ -33,7 +33,7 @@ import math
 import os
 import re
 import subprocess
-from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +41,7 @@ import numpy as np
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_dir, check_output
+from stylespeaker.common.progress import Progress, report
 
 from ...reconstruction.face_model import load_face_model
 from . import layout as L
@@ -48,9 +49,6 @@ from . import layout as L
 GENERATOR = "stylespeaker.model.corpus.from_videos"
 GENERATOR_VERSION = 1
 UNSEEN_FILE = "unseen.txt"
-
-#: progress(stage, done, total); stage "clips" (done after each clip).
-Progress = Callable[[str, int, int], None]
 
 _PTS = re.compile(r"pts_time:\s*(-?[0-9.]+(?:e-?\d+)?)")
 _SAFE_SUBJECT = re.compile(r"[^A-Za-z0-9._\-]+")
@@ -167,6 +165,16 @@ def _safe(name: str, pattern: re.Pattern[str] = _SAFE_SUBJECT) -> str:
     return s or "x"
 
 
+@dataclass
+class _Clip:
+    """One reconstructed clip, kept until its speaker's template is known."""
+
+    sid: str
+    vertices: np.ndarray  # (T, V, 3) float32 metres, head pose removed
+    template: np.ndarray  # (V, 3) float32: this clip's own reconstructed neutral face
+    info: dict[str, Any]  # its metadata.json record
+
+
 def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathLike[str],
                        fps: float = 30.0, force: bool = False, progress: Progress | None = None,
                        device: str = "auto") -> Path:
@@ -192,7 +200,6 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
             no audio stream, ...), naming that clip. Nothing is written then.
     """
     from ...reconstruction.landmarks import FaceLandmarker
-    from ...reconstruction.reconstruct import reconstruct_video, tool_version
 
     vdir = Path(video_dir)
     clips, warnings = _scan(vdir)
@@ -214,78 +221,108 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
         for speaker, files in clips.items():
             subject = subjects[speaker]
             seen = speaker not in unseen
-            n_train, n_val, _ = split_rule(len(files)) if seen else (0, 0, 0)
-            recon: list[tuple[str, Path, np.ndarray, np.ndarray, dict[str, Any]]] = []
-            names: set[str] = set()
-            for j, clip in enumerate(files):
-                sentence = _safe(clip.stem, _SAFE_SENTENCE)
-                if sentence in names:
-                    raise InputError(clip, "two clips of this speaker map to the same name")
-                names.add(sentence)
-                seq, report = reconstruct_video(clip, fps=fps, device=device,
-                                                landmarker=landmarker, face_model=fm)
-                audio, offset = aligned_audio(clip, seq.num_frames, fps)
-                sid = L.sequence_id(subject, sentence)
-                L.write_wav(tmp / L.WAV_DIR / f"{sid}.wav", audio)
-                split = ("test-b" if not seen else "train" if j < n_train
-                         else "val" if j < n_train + n_val else "test-a")
-                valid = seq.valid_mask
-                info = {
-                    "subject": subject, "sentence": sentence, "split": split,
-                    "source": os.fspath(clip), "frames": seq.num_frames,
-                    "duration_s": round(seq.num_frames / fps, 6),
-                    "valid_frames": int(valid.sum()),
-                    "invalid_frames": [int(i) for i in np.flatnonzero(~valid)],
-                    "audio_offset_s": round(offset, 6),
-                    "detection_rate": report["detection_rate"],
-                    "reprojection_rmse_px_median": report["reprojection_rmse_px"]["median"],
-                    "warnings": report["warnings"],
-                }
-                recon.append((sid, clip, seq.vertices, seq.template, info))
-                splits[split].append(sid)
-                done += 1
-                if progress is not None:
-                    progress("clips", done, total)
-            speaker_t = np.median(np.stack([r[3] for r in recon]), axis=0).astype(np.float32)
-            templates[subject] = speaker_t
-            for sid, _clip, verts, clip_t, info in recon:
-                rebased = verts - clip_t[None] + speaker_t[None]
-                L.write_vertices(tmp / L.VERTICES_DIR / f"{sid}.npy", rebased)
-                info["template_offset_mm_rms"] = round(float(
-                    1000 * np.sqrt(np.mean(np.sum((clip_t - speaker_t) ** 2, axis=1)))), 4)
-                utterances[sid] = info
+            recon = _reconstruct_speaker(tmp, files, subject, seen, fps, device, landmarker,
+                                         fm, progress, (done, total))
+            done += len(files)
+            for c in recon:
+                splits[c.info["split"]].append(c.sid)
+            templates[subject] = _rebase(tmp, recon)
+            utterances.update({c.sid: c.info for c in recon})
             speakers_meta[subject] = {"seen": seen, "folder": speaker, "clips": len(files)}
         L.write_templates(tmp / L.TEMPLATES, templates)
         L.write_faces(tmp, fm.faces, fm.arrays.template)
-        seen_subjects = [subjects[s] for s in clips if s not in unseen]
-        meta = {
-            "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "from-videos",
-            "generator": {"name": GENERATOR, "version": GENERATOR_VERSION,
-                          "tool_version": tool_version()},
-            "source": os.fspath(vdir), "fps": float(fps), "units": "m",
-            "sample_rate": L.SAMPLE_RATE,
-            "face_model": {"id": fm.model_id, "num_vertices": fm.num_vertices,
-                           "num_faces": int(len(fm.faces)),
-                           "fingerprint": fm.arrays.fingerprint()},
-            "files": {"wav": L.WAV_DIR, "vertices": L.VERTICES_DIR, "templates": L.TEMPLATES,
-                      "faces": L.FACES, "template_mesh": L.TEMPLATE_OBJ},
-            "subjects": {"train": seen_subjects,
-                         "unseen": [subjects[s] for s in clips if s in unseen]},
-            "split_rule": {"per_seen_speaker": "clips sorted by name; test-a = last "
-                           "round(0.1 n) (>= 1 if n >= 2), val = the round(0.1 n) before "
-                           "(>= 1 if >= 2 clips remain), train = the rest",
-                           "unseen": f"speakers listed in {UNSEEN_FILE}: every clip test-b"},
-            "template_rule": "per speaker: element-wise median of the clips' reconstructed "
-                             "templates; clip vertices re-based onto it",
-            "audio_alignment": "audio starts at the first video frame (ffmpeg first-frame "
-                               "pts of video minus audio), length frames / fps",
-            "warnings": warnings,
-            "splits": splits,
-            "speakers": speakers_meta,
-            "utterances": utterances,
-        }
+        meta = _metadata(vdir, fps, fm, warnings, splits, speakers_meta, utterances,
+                         [subjects[s] for s in clips if s not in unseen],
+                         [subjects[s] for s in clips if s in unseen])
         L.write_json(tmp / L.METADATA, meta)
     return out
+
+
+def _reconstruct_speaker(tmp: Path, files: list[Path], subject: str, seen: bool, fps: float,
+                         device: str, landmarker: Any, fm: Any, progress: Progress | None,
+                         count: tuple[int, int]) -> list[_Clip]:
+    """Reconstruct one speaker's clips (sorted by name) and write their aligned wavs.
+
+    ``count``: (clips done before this speaker, all clips), for ``progress``.
+    """
+    from ...reconstruction.reconstruct import reconstruct_video
+
+    n_train, n_val, _ = split_rule(len(files)) if seen else (0, 0, 0)
+    recon: list[_Clip] = []
+    names: set[str] = set()
+    for j, clip in enumerate(files):
+        sentence = _safe(clip.stem, _SAFE_SENTENCE)
+        if sentence in names:
+            raise InputError(clip, "two clips of this speaker map to the same name")
+        names.add(sentence)
+        seq, rep = reconstruct_video(clip, fps=fps, device=device, landmarker=landmarker,
+                                     face_model=fm)
+        audio, offset = aligned_audio(clip, seq.num_frames, fps)
+        sid = L.sequence_id(subject, sentence)
+        L.write_wav(tmp / L.WAV_DIR / f"{sid}.wav", audio)
+        split = ("test-b" if not seen else "train" if j < n_train
+                 else "val" if j < n_train + n_val else "test-a")
+        valid = seq.valid_mask
+        info = {
+            "subject": subject, "sentence": sentence, "split": split,
+            "source": os.fspath(clip), "frames": seq.num_frames,
+            "duration_s": round(seq.num_frames / fps, 6),
+            "valid_frames": int(valid.sum()),
+            "invalid_frames": [int(i) for i in np.flatnonzero(~valid)],
+            "audio_offset_s": round(offset, 6),
+            "detection_rate": rep["detection_rate"],
+            "reprojection_rmse_px_median": rep["reprojection_rmse_px"]["median"],
+            "warnings": rep["warnings"],
+        }
+        recon.append(_Clip(sid, seq.vertices, seq.template, info))
+        report(progress, "clips", count[0] + j + 1, count[1])
+    return recon
+
+
+def _rebase(tmp: Path, recon: list[_Clip]) -> np.ndarray:
+    """The speaker's template (element-wise median of its clips' templates, (V, 3) float32);
+    writes each clip's vertices re-based onto it and records the clip's template offset."""
+    speaker_t = np.median(np.stack([c.template for c in recon]), axis=0).astype(np.float32)
+    for c in recon:
+        rebased = c.vertices - c.template[None] + speaker_t[None]
+        L.write_vertices(tmp / L.VERTICES_DIR / f"{c.sid}.npy", rebased)
+        c.info["template_offset_mm_rms"] = round(float(
+            1000 * np.sqrt(np.mean(np.sum((c.template - speaker_t) ** 2, axis=1)))), 4)
+    return speaker_t
+
+
+def _metadata(vdir: Path, fps: float, fm: Any, warnings: list[str],
+              splits: dict[str, list[str]], speakers_meta: dict[str, Any],
+              utterances: dict[str, Any], seen_subjects: list[str],
+              unseen_subjects: list[str]) -> dict[str, Any]:
+    """``metadata.json`` of a corpus from videos (``docs/corpus.md``)."""
+    from ...reconstruction.reconstruct import tool_version
+
+    return {
+        "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "from-videos",
+        "generator": {"name": GENERATOR, "version": GENERATOR_VERSION,
+                      "tool_version": tool_version()},
+        "source": os.fspath(vdir), "fps": float(fps), "units": "m",
+        "sample_rate": L.SAMPLE_RATE,
+        "face_model": {"id": fm.model_id, "num_vertices": fm.num_vertices,
+                       "num_faces": int(len(fm.faces)),
+                       "fingerprint": fm.arrays.fingerprint()},
+        "files": {"wav": L.WAV_DIR, "vertices": L.VERTICES_DIR, "templates": L.TEMPLATES,
+                  "faces": L.FACES, "template_mesh": L.TEMPLATE_OBJ},
+        "subjects": {"train": seen_subjects, "unseen": unseen_subjects},
+        "split_rule": {"per_seen_speaker": "clips sorted by name; test-a = last "
+                       "round(0.1 n) (>= 1 if n >= 2), val = the round(0.1 n) before "
+                       "(>= 1 if >= 2 clips remain), train = the rest",
+                       "unseen": f"speakers listed in {UNSEEN_FILE}: every clip test-b"},
+        "template_rule": "per speaker: element-wise median of the clips' reconstructed "
+                         "templates; clip vertices re-based onto it",
+        "audio_alignment": "audio starts at the first video frame (ffmpeg first-frame "
+                           "pts of video minus audio), length frames / fps",
+        "warnings": warnings,
+        "splits": splits,
+        "speakers": speakers_meta,
+        "utterances": utterances,
+    }
 
 
 __all__ = ["UNSEEN_FILE", "aligned_audio", "corpus_from_videos", "split_rule", "stream_start"]

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,7 @@ import torch
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_dir, check_output
+from stylespeaker.common.progress import Progress, report
 
 from ...reconstruction.face_model import load_face_model
 from . import layout as L
@@ -58,9 +58,6 @@ SMALL = {"speakers": 4, "unseen": 2, "sentences": 6}
 """``--small``: 4 seen + 2 unseen speakers × 6 sentences (36 utterances, a few seconds)."""
 REFERENCE_SPLIT = (32, 4, 4)
 """Train / val / Test-A sentences per seen speaker at 40 sentences; scaled otherwise."""
-
-#: progress(stage, done, total); stage "utterances".
-Progress = Callable[[str, int, int], None]
 
 
 def split_counts(sentences: int) -> tuple[int, int, int]:
@@ -165,19 +162,6 @@ class _Collected:
     templates: dict[str, np.ndarray] = field(default_factory=dict)  # subject → (V, 3) float32
 
 
-def _counter(progress: Progress | None, total: int) -> Callable[[], None]:
-    """A callable that counts finished utterances and reports them to ``progress``."""
-    done = 0
-
-    def step() -> None:
-        nonlocal done
-        done += 1
-        if progress is not None:
-            progress("utterances", done, total)
-
-    return step
-
-
 def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int = 8,
                  sentences: int = 40, seed: int = 0, small: bool = False, fps: float = 30.0,
                  augment: bool = False, force: bool = False,
@@ -223,13 +207,13 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
                  voices=voices, augment=augment, voice_names=tts.list_voices("en"),
                  fm=load_face_model(dtype=torch.float64), fm32=load_face_model(), tts=tts)
     seen_names, unseen_names = speaker_names(int(speakers), int(unseen))
-    step = _counter(progress, (len(seen_names) + len(unseen_names)) * plan.sentences)
+    total = (len(seen_names) + len(unseen_names)) * plan.sentences
     got = _Collected()
     with atomic_dir(out, force) as tmp:
         for d in (L.WAV_DIR, L.VERTICES_DIR, L.PHONEMES_DIR, L.COEFFICIENTS_DIR):
             (tmp / d).mkdir()
         for k, subject in enumerate(seen_names + unseen_names):
-            _synth_speaker(tmp, plan, got, k, subject, k < len(seen_names), step)
+            _synth_speaker(tmp, plan, got, k, subject, k < len(seen_names), progress, total)
         L.write_templates(tmp / L.TEMPLATES, got.templates)
         L.write_faces(tmp, plan.fm32.faces, plan.fm32.arrays.template)
         meta = _metadata(seed, fps, plan.fm32, int(speakers), int(unseen), plan.sentences,
@@ -240,7 +224,7 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
 
 
 def _synth_speaker(tmp: Path, plan: _Plan, got: _Collected, k: int, subject: str, seen: bool,
-                   step: Callable[[], None]) -> None:
+                   progress: Progress | None, total: int) -> None:
     """Speaker ``k``: style, voice and template from its own generator, then its sentences
     (each written as it is made; the vertices in one batch at the end)."""
     srng = plan.rng(1, k)
@@ -262,7 +246,7 @@ def _synth_speaker(tmp: Path, plan: _Plan, got: _Collected, k: int, subject: str
         coeff_list.append(coeffs)
         ids.append(sid)
         got.splits[split].append(sid)
-        step()
+        report(progress, "utterances", k * plan.sentences + j + 1, total)
     _write_vertices(tmp, plan.fm, template, ids, coeff_list)
 
 
