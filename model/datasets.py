@@ -367,31 +367,47 @@ def open_dataset(path: str | os.PathLike[str], dataset: str = "auto", *,
         dataset = "synthetic"
     if dataset == "synthetic":
         return _open_ours(root)
-    pairs = _scan_pairs(root)
-    if dataset == "vocaset":
+    return _open_faceformer(root, dataset, fps, units, split_file)
+
+
+def _kind_rates(root: Path, kind: str, fps: float | None,
+                units: str | None) -> tuple[float, int, str, list[str]]:
+    """(file fps, frame step, units, one-hot subject order) of a FaceFormer-layout kind
+    (the generic kind's order comes from its train split later)."""
+    if kind == "vocaset":
         src_fps = _check_num(root, "fps", fps) if fps is not None else VOCASET_FPS
-        step, unit, order = 2, "m", list(VOCASET_TRAIN)
-    elif dataset == "biwi":
+        return src_fps, 2, "m", list(VOCASET_TRAIN)
+    if kind == "biwi":
         src_fps = _check_num(root, "fps", fps) if fps is not None else BIWI_FPS
-        step, unit, order = 1, "biwi", list(BIWI_SEEN)
-    else:
-        if fps is None:
-            raise InputError(root, "generic datasets need their frame rate (--fps)")
-        src_fps, step, unit, order = _check_num(root, "fps", fps), 1, units or "m", []
-    names = {stem: _split_name(stem, dataset, npy) for stem, (_, npy) in pairs.items()}
-    splits: dict[str, str | None] = {}
-    if dataset == "generic":
-        sf = Path(split_file) if split_file is not None else root / "splits.json"
-        if split_file is not None or sf.is_file():
-            given = _read_split_file(sf)
-            for i in sorted(set(given) - set(pairs)):
-                raise InputError(sf, f"lists {i!r}, which has no files")
-            splits = {stem: given.get(stem) for stem in pairs}
-        else:
-            splits = dict.fromkeys(pairs, "train")
-    else:
-        rule = _vocaset_split if dataset == "vocaset" else _biwi_split
-        splits = {stem: rule(*names[stem], pairs[stem][1]) for stem in pairs}
+        return src_fps, 1, "biwi", list(BIWI_SEEN)
+    if fps is None:
+        raise InputError(root, "generic datasets need their frame rate (--fps)")
+    return _check_num(root, "fps", fps), 1, units or "m", []
+
+
+def _kind_splits(root: Path, kind: str, pairs: dict[str, tuple[Path, Path]],
+                 names: dict[str, tuple[str, str]],
+                 split_file: str | os.PathLike[str] | None) -> dict[str, str | None]:
+    """stem → split: VOCA's / BIWI's subject rules, or (generic) a split file, else train."""
+    if kind != "generic":
+        rule = _vocaset_split if kind == "vocaset" else _biwi_split
+        return {stem: rule(*names[stem], pairs[stem][1]) for stem in pairs}
+    sf = Path(split_file) if split_file is not None else root / "splits.json"
+    if split_file is None and not sf.is_file():
+        return dict.fromkeys(pairs, "train")
+    given = _read_split_file(sf)
+    for i in sorted(set(given) - set(pairs)):
+        raise InputError(sf, f"lists {i!r}, which has no files")
+    return {stem: given.get(stem) for stem in pairs}
+
+
+def _open_faceformer(root: Path, kind: str, fps: float | None, units: str | None,
+                     split_file: str | os.PathLike[str] | None) -> DatasetIndex:
+    """VOCASET, BIWI or generic: subjects, sentences and splits from the file names."""
+    pairs = _scan_pairs(root)
+    src_fps, step, unit, order = _kind_rates(root, kind, fps, units)
+    names = {stem: _split_name(stem, kind, npy) for stem, (_, npy) in pairs.items()}
+    splits = _kind_splits(root, kind, pairs, names, split_file)
     used_by = {}
     for stem, (subject, _) in names.items():
         used_by.setdefault(subject, pairs[stem][1])
@@ -403,12 +419,12 @@ def open_dataset(path: str | os.PathLike[str], dataset: str = "auto", *,
         seqs.append(SequenceInfo(id=stem, subject=subject, sentence=sentence, wav=wav,
                                  vertices=npy, fps=src_fps / step, units=unit,
                                  split=splits[stem], frame_step=step, frames=frames))
-    if dataset == "generic":
+    if kind == "generic":
         order = sorted({s.subject for s in seqs if s.split == "train"})
     else:
         present = {s.subject for s in seqs}
         order = [s for s in order if s in present]
-    return DatasetIndex(root=root, kind=dataset, fps=src_fps / step, units=unit,
+    return DatasetIndex(root=root, kind=kind, fps=src_fps / step, units=unit,
                         sequences=seqs, templates=templates, train_subjects=order,
                         faces=L.read_faces(root))
 
