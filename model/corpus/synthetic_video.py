@@ -393,16 +393,7 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
     if mouth not in ("color", "photo"):
         raise ValueError(f"mouth must be 'color' or 'photo', got {mouth!r}")
     tex = astronaut_texture() if texture is None else np.asarray(texture)
-    H = tex.shape[0]
-    stripe = np.empty((_STRIPE, tex.shape[1], 3), np.uint8)
-    stripe[:] = np.round(np.asarray(mouth_color) * 255).astype(np.uint8)
-    atlas = np.concatenate([tex[..., :3], stripe], 0)
-    Ht = atlas.shape[0]
-    uv0 = fm.arrays.uv.astype(np.float64)
-    uv = uv0.copy()
-    uv[:, 1] = 1.0 - (1.0 - uv0[:, 1]) * H / Ht  # the photo keeps its rows at the top
-    dark = np.array([0.5, 1.0 - (H + _STRIPE / 2) / Ht])
-
+    atlas, uv, dark = _atlas(fm, tex, mouth_color)
     loops = _boundary_loops(fm.arrays.faces)
     outline = max(loops, key=len)
     holes = [lp for lp in loops if lp is not outline]
@@ -412,54 +403,90 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
     ordered = mouth_loop + [lp for lp in holes if 13 not in lp]
     faces = [np.asarray(fm.arrays.faces, np.int64)]
     uvs = [uv]
-    depths: list[float] = []
-    n = uv.shape[0]
-    for i, loop in enumerate(ordered):
-        L = len(loop)
-        ring = np.arange(n, n + L)
-        centre = n + L
-        faces.append(np.stack([ring, np.roll(ring, -1), np.full(L, centre)], 1))
-        if i == 0 and mouth == "color":
-            uvs.append(np.tile(dark, (L + 1, 1)))
-            depths.append(mouth_depth_m)
-        elif i == 0:  # centre: midway between the inner lips' middle vertices 13 and 14
-            ring_uv = uv[loop]
-            mid = uv[[13, 14]].mean(0, keepdims=True) if 14 in loop else ring_uv.mean(0)[None]
-            uvs.append(np.concatenate([ring_uv, mid], 0))
-            depths.append(mouth_depth_m)
-        else:
-            ring_uv = uv[loop]
-            uvs.append(np.concatenate([ring_uv, ring_uv.mean(0, keepdims=True)], 0))
-            depths.append(eye_depth_m)
-        n += L + 1
+    depths = _cap_fans(ordered, uv, dark, mouth == "color", (mouth_depth_m, eye_depth_m),
+                       faces, uvs)
     skirt = None
     if skirt_m:
-        tm = fm.arrays.template.astype(np.float64)
-        X = np.c_[tm[:, :2], np.ones(len(tm))]
-        affine = np.linalg.lstsq(X, uv, rcond=None)[0][:2]  # (2, 2): metres → uv
-        edge = tm[outline]
-        radial = edge[:, :2] - edge[:, :2].mean(0)
-        radial /= np.linalg.norm(radial, axis=1, keepdims=True).clip(1e-9)
-        offs = []
-        prev = np.asarray(outline)
-        for w, back in zip(skirt_m, skirt_back_m, strict=True):
-            off = np.zeros((len(outline), 3))
-            off[:, :2] = w * radial
-            off[:, 2] = -back
-            offs.append(off)
-            ring = np.arange(n, n + len(outline))
-            a, b = prev, np.roll(prev, -1)
-            c, d = ring, np.roll(ring, -1)
-            faces.append(np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]))
-            uvs.append(np.clip(uv[outline] + off[:, :2] @ affine, 0.0, 1.0))
-            prev = ring
-            n += len(outline)
-        skirt = np.stack(offs)
+        skirt = _skirt(fm, outline, uv, skirt_m, skirt_back_m, faces, uvs)
     return HoleCaps(tuple(tuple(lp) for lp in ordered), tuple(depths), np.concatenate(faces),
                     np.concatenate(uvs).astype(np.float32), atlas,
                     tuple(outline) if skirt is not None else (), skirt)
 
 
+def _atlas(fm: FaceModel, tex: np.ndarray, mouth_color: tuple[float, float, float]
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The texture with a ``mouth_color`` stripe appended below: (atlas (H + stripe, W, 3)
+    uint8, the model's uv (V, 2) float64 remapped into it, the stripe's uv (2,))."""
+    H = tex.shape[0]
+    stripe = np.empty((_STRIPE, tex.shape[1], 3), np.uint8)
+    stripe[:] = np.round(np.asarray(mouth_color) * 255).astype(np.uint8)
+    atlas = np.concatenate([tex[..., :3], stripe], 0)
+    Ht = atlas.shape[0]
+    uv0 = fm.arrays.uv.astype(np.float64)
+    uv = uv0.copy()
+    uv[:, 1] = 1.0 - (1.0 - uv0[:, 1]) * H / Ht  # the photo keeps its rows at the top
+    return atlas, uv, np.array([0.5, 1.0 - (H + _STRIPE / 2) / Ht])
+
+
+def _cap_fans(ordered: list[list[int]], uv: np.ndarray, dark: np.ndarray, flat_mouth: bool,
+              depth_m: tuple[float, float], faces: list[np.ndarray],
+              uvs: list[np.ndarray]) -> list[float]:
+    """Append one triangle fan per hole (mouth first) to ``faces`` / ``uvs``; returns each
+    cap's depth. Cap vertices: a copy of the loop, then its centre, after those so far.
+
+    ``depth_m``: (mouth, eyes). ``flat_mouth``: the mouth cap takes the stripe's colour
+    (``dark`` uv), else the photo inside the lips.
+    """
+    depths: list[float] = []
+    n = sum(len(u) for u in uvs)
+    for i, loop in enumerate(ordered):
+        L = len(loop)
+        ring = np.arange(n, n + L)
+        centre = n + L
+        faces.append(np.stack([ring, np.roll(ring, -1), np.full(L, centre)], 1))
+        if i == 0 and flat_mouth:
+            uvs.append(np.tile(dark, (L + 1, 1)))
+            depths.append(depth_m[0])
+        elif i == 0:  # centre: midway between the inner lips' middle vertices 13 and 14
+            ring_uv = uv[loop]
+            mid = uv[[13, 14]].mean(0, keepdims=True) if 14 in loop else ring_uv.mean(0)[None]
+            uvs.append(np.concatenate([ring_uv, mid], 0))
+            depths.append(depth_m[0])
+        else:
+            ring_uv = uv[loop]
+            uvs.append(np.concatenate([ring_uv, ring_uv.mean(0, keepdims=True)], 0))
+            depths.append(depth_m[1])
+        n += L + 1
+    return depths
+
+
+def _skirt(fm: FaceModel, outline: list[int], uv: np.ndarray, skirt_m: tuple[float, ...],
+           skirt_back_m: tuple[float, ...], faces: list[np.ndarray],
+           uvs: list[np.ndarray]) -> np.ndarray:
+    """Append the skirt rings' quads (as triangle pairs) and uvs to ``faces`` / ``uvs``;
+    returns their offsets (rings, len(outline), 3) metres (see :func:`hole_caps`)."""
+    n = sum(len(u) for u in uvs)
+    tm = fm.arrays.template.astype(np.float64)
+    X = np.c_[tm[:, :2], np.ones(len(tm))]
+    affine = np.linalg.lstsq(X, uv, rcond=None)[0][:2]  # (2, 2): metres → uv
+    edge = tm[outline]
+    radial = edge[:, :2] - edge[:, :2].mean(0)
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True).clip(1e-9)
+    offs = []
+    prev = np.asarray(outline)
+    for w, back in zip(skirt_m, skirt_back_m, strict=True):
+        off = np.zeros((len(outline), 3))
+        off[:, :2] = w * radial
+        off[:, 2] = -back
+        offs.append(off)
+        ring = np.arange(n, n + len(outline))
+        a, b = prev, np.roll(prev, -1)
+        c, d = ring, np.roll(ring, -1)
+        faces.append(np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]))
+        uvs.append(np.clip(uv[outline] + off[:, :2] @ affine, 0.0, 1.0))
+        prev = ring
+        n += len(outline)
+    return np.stack(offs)
 # --------------------------------------------------------------------------------------------
 # the clip
 # --------------------------------------------------------------------------------------------
