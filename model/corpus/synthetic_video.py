@@ -7,7 +7,9 @@ TTS phoneme timings (jaw, lips, bilabial closures, blinks, brow raises), a smoot
 per clip (:func:`talking_light`: a key light never from below). Rendered with :mod:`.render`
 (orthographic camera = the front end's weak-perspective model) into an H.264 mp4 with the TTS
 audio. Used by the closed-loop benchmark
-(``benchmarks/bench_closed_loop.py``) and reusable by demos and corpora.
+(``benchmarks/bench_closed_loop.py``; the scoring against the truth is
+:mod:`stylespeaker.reconstruction.closed_loop`, fed by :meth:`SyntheticClip.truth`) and
+reusable by demos and corpora.
 
 The face model is an open mask with holes at the eyes and the mouth. So that a face detector
 sees a face, the holes are capped (:func:`hole_caps`): each eye by a fan to a point 2 mm
@@ -38,6 +40,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ...reconstruction.closed_loop import Truth, project
+from ...reconstruction.closed_loop import compare_reconstruction as _compare
 from ...reconstruction.face_model import FaceModel, astronaut_texture, load_face_model
 from ...reconstruction.render import Light, OrthographicCamera, random_light, render_sequence
 
@@ -487,6 +491,8 @@ def _skirt(fm: FaceModel, outline: list[int], uv: np.ndarray, skirt_m: tuple[flo
         prev = ring
         n += len(outline)
     return np.stack(offs)
+
+
 # --------------------------------------------------------------------------------------------
 # the clip
 # --------------------------------------------------------------------------------------------
@@ -529,6 +535,12 @@ class SyntheticClip:
     @property
     def num_frames(self) -> int:
         return int(self.vertices.shape[0])
+
+    def truth(self) -> Truth:
+        """The arrays :func:`~stylespeaker.reconstruction.closed_loop.compare_reconstruction`
+        scores a reconstruction of this clip against."""
+        return Truth(vertices=self.vertices, template=self.template, pose=self.pose,
+                     scale=self.motion.scale, px_per_m=self.px_per_m)
 
 
 def _image_pose(motion: HeadMotion, camera: OrthographicCamera,
@@ -689,9 +701,7 @@ def render_clip(out_path: str | os.PathLike[str], seed: int, *, duration_s: floa
 def project_truth(clip: SyntheticClip, n: int | None = None) -> np.ndarray:
     """(T, V, 3) float64: the true mesh of the first ``n`` frames through the true pose
     (x, y image pixels, z camera depth in pixels)."""
-    P = clip.pose[:n].astype(np.float64)
-    v = clip.vertices[:n].astype(np.float64)
-    return v @ np.swapaxes(P[:, :3, :3], -1, -2) + P[:, None, :3, 3]
+    return project(clip.vertices[:n], clip.pose[:n])
 
 
 def true_landmarks(clip: SyntheticClip, noise_px: float = 0.0,
@@ -715,149 +725,17 @@ def true_landmarks(clip: SyntheticClip, noise_px: float = 0.0,
     return out.astype(np.float32)
 
 
-# --------------------------------------------------------------------------------------------
-# comparison with a reconstruction
-# --------------------------------------------------------------------------------------------
-def _project_so3(M: np.ndarray) -> np.ndarray:
-    """The rotation nearest (Frobenius) to a 3×3 matrix."""
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    return U @ np.diag([1.0, 1.0, d]) @ Vt
-
-
-def _angle_deg(R: np.ndarray) -> np.ndarray:
-    """Rotation angles (degrees) of (..., 3, 3)."""
-    c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
-
-
-def _rel_rms(err: np.ndarray, ref: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(err ** 2)) / max(np.sqrt(np.mean(ref ** 2)), 1e-12))
-
-
 def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: np.ndarray,
                            pose: np.ndarray, valid: np.ndarray | None = None,
                            lips: np.ndarray | None = None,
                            gap_vertices: tuple[int, int] = (13, 14),
                            landmarks: np.ndarray | None = None) -> dict[str, Any]:
-    """Compare a reconstruction (``MeshSequence`` fields at the clip's frame rate, frame j at
-    j / fps) with the clip's truth, after aligning the conventions.
+    """Transitional: :func:`stylespeaker.reconstruction.closed_loop.compare_reconstruction`
+    on ``clip``'s truth (kept until the benchmarks call that directly; it will be removed).
 
-    Alignment (both estimated from the poses, never from the lips):
-
-    - rotation offset O: the reconstruction's canonical frame may differ from the model's
-      by a constant rotation (its stable-point alignment of another speaker's face), so
-      R_rec ≈ R_true · O; O = the rotation nearest to the mean of R_trueᵀ R_rec over the
-      valid frames (chordal L2 mean). Rotation errors are reported raw and after removing O.
-    - scale: the reconstruction's metres are normalised to the model template's size (one
-      scale s_rec px/m per video); the truth's are k · σ_t px/m. The reconstructed motion is
-      brought to true metres by a = s_rec / (k · median σ) (``*_metric`` fields: a = 1).
-
-    Reconstructed motion in the truth's frame: ``a · (v_rec − τ_rec) · Oᵀ``.
-
-    Returns:
-        a dict: ``frames``, ``valid_frames``, ``rotation_error_deg`` (median / p95 / max after
-        the offset), ``rotation_error_raw_deg`` (no offset), ``rotation_offset_deg``,
-        ``scale_ratio`` (a), ``lip_motion_error`` (relative RMS, the bar's number),
-        ``lip_motion_error_metric`` (a = 1), ``lip_motion_error_centred`` (each vertex's mean
-        motion removed from both: the part a constant rest-face difference cannot explain),
-        ``lip_motion_rms_mm``, ``lip_gap_r`` (Pearson r of the vertical inner-lip gap) and
-        ``lip_gap_range_mm`` (true, reconstructed).
-
-        With ``landmarks`` (T, ≥V, 3) pixels (MediaPipe's, ``MeshSequence.landmarks``), the
-        diagnostic ceiling of any fit to them: ``truth_reprojection_rmse_px`` (the true mesh
-        through the true pose against the landmarks' x, y; median over frames), and the
-        landmarks mapped into the true canonical frame with the *true* pose (z shifted per
-        frame to the truth's on the stable points, MediaPipe z being relative):
-        ``landmark_lip_motion_error_centred`` (all axes), ``landmark_lip_motion_error_xy``
-        (x, y only; both centred like ``lip_motion_error_centred``) and ``landmark_lip_gap_r``;
-        and in the image itself (no MediaPipe z, no canonical mapping): the landmarks' lip
-        motion against the true projection's (both relative to the true template's projection
-        and centred per vertex), ``landmark_lip_motion_error_image`` / ``lip_motion_rms_px``
-        (the true image motion) / ``landmark_lip_gap_r_image``.
-
-        ``lip_motion_axes_mm``: the true motion's and the error's RMS per canonical axis (x,
-        y, z; ``error_centred`` after the per-vertex means), the parts of the bar's number.
+    ``clip``: a :class:`SyntheticClip` or anything with its ``vertices``, ``template``,
+    ``pose``, ``motion.scale`` and ``px_per_m``.
     """
-    from ...reconstruction.face_model import build_face_model_arrays
-
-    lips = build_face_model_arrays().regions["lips"] if lips is None else np.asarray(lips)
-    n = min(clip.num_frames, vertices.shape[0], pose.shape[0])
-    ok = np.ones(n, bool) if valid is None else np.asarray(valid[:n], bool)
-    P_true = clip.pose[:n]
-    sig = clip.motion.scale[:n]
-    R_true = P_true[:, :3, :3] / (clip.px_per_m * sig)[:, None, None]
-    A = np.asarray(pose[:n, :3, :3], np.float64)
-    s_rec = np.cbrt(np.linalg.det(A))
-    R_rec = A / s_rec[:, None, None]
-    rel = np.swapaxes(R_true, -1, -2) @ R_rec
-    off = _project_so3(rel[ok].mean(0))
-    err = _angle_deg(np.swapaxes(R_true @ off, -1, -2) @ R_rec)[ok]
-    raw = _angle_deg(rel)[ok]
-    a = float(np.median(s_rec[ok]) / (clip.px_per_m * np.median(sig[ok])))
-
-    true_m = (clip.vertices[:n, lips] - clip.template[lips]).astype(np.float64)[ok]
-    rec_m = ((vertices[:n, lips] - template[lips]).astype(np.float64) @ off.T)[ok]
-    centred_t = true_m - true_m.mean(0)
-    centred_r = a * (rec_m - rec_m.mean(0))
-    i, j = gap_vertices
-    gap_t = (clip.vertices[:n, i, 1] - clip.vertices[:n, j, 1]).astype(np.float64)[ok]
-    rec_v = vertices[:n].astype(np.float64) @ off.T
-    gap_r = a * (rec_v[:, i, 1] - rec_v[:, j, 1])[ok]
-    r = float(np.corrcoef(gap_t, gap_r)[0, 1]) if gap_t.std() > 0 and gap_r.std() > 0 \
-        else float("nan")
-
-    def stats(x: np.ndarray) -> dict[str, float]:
-        return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
-                "max": float(x.max())}
-
-    extra: dict[str, float] = {}
-    if landmarks is not None:
-        from ...reconstruction.face_model import build_face_model_arrays as _arrays
-
-        V = clip.vertices.shape[1]
-        L = np.asarray(landmarks[:n, :V], np.float64)
-        tv = clip.vertices[:n].astype(np.float64)
-        q = project_truth(clip, n)
-        extra["truth_reprojection_rmse_px"] = float(np.median(
-            np.sqrt(((q[..., :2] - L[..., :2]) ** 2).sum(-1).mean(-1))[ok]))
-        x = np.einsum("tij,tvj->tvi", np.linalg.inv(P_true[:, :3, :3]),
-                      L - P_true[:, None, :3, 3])
-        st = _arrays().regions["stable"]
-        x[..., 2] += (tv[:, st, 2] - x[:, st, 2]).mean(1, keepdims=True)
-        ml = x[ok][:, lips] - x[ok][:, lips].mean(0)
-        extra["landmark_lip_motion_error_centred"] = _rel_rms(ml - centred_t, centred_t)
-        extra["landmark_lip_motion_error_xy"] = _rel_rms((ml - centred_t)[..., :2],
-                                                         centred_t[..., :2])
-        gl = (x[:, i, 1] - x[:, j, 1])[ok]
-        extra["landmark_lip_gap_r"] = float(np.corrcoef(gap_t, gl)[0, 1])
-        # in the image itself (no MediaPipe z): landmark − true projection of the template,
-        # against the true projection's motion, both centred per vertex
-        q0 = (np.einsum("tij,vj->tvi", P_true[:, :3, :3], clip.template.astype(np.float64))
-              + P_true[:, None, :3, 3])
-        mt = (q[:, lips, :2] - q0[:, lips, :2])[ok]
-        mlm = (L[:, lips, :2] - q0[:, lips, :2])[ok]
-        mt, mlm = mt - mt.mean(0), mlm - mlm.mean(0)
-        extra["landmark_lip_motion_error_image"] = _rel_rms(mlm - mt, mt)
-        extra["lip_motion_rms_px"] = float(np.sqrt(np.mean(mt ** 2)))
-        extra["landmark_lip_gap_r_image"] = float(np.corrcoef(
-            (q[:, i, 1] - q[:, j, 1])[ok], (L[:, i, 1] - L[:, j, 1])[ok])[0, 1])
-    return {
-        **extra,
-        "frames": int(n), "valid_frames": int(ok.sum()),
-        "rotation_error_deg": stats(err), "rotation_error_raw_deg": stats(raw),
-        "rotation_offset_deg": float(_angle_deg(off)),
-        "scale_ratio": a,
-        "lip_motion_error": _rel_rms(a * rec_m - true_m, true_m),
-        "lip_motion_error_metric": _rel_rms(rec_m - true_m, true_m),
-        "lip_motion_error_centred": _rel_rms(centred_r - centred_t, centred_t),
-        "lip_motion_rms_mm": float(1000 * np.sqrt(np.mean(true_m ** 2))),
-        "lip_motion_axes_mm": {
-            "true": [float(1000 * np.sqrt(np.mean(true_m[..., c] ** 2))) for c in range(3)],
-            "error": [float(1000 * np.sqrt(np.mean((a * rec_m - true_m)[..., c] ** 2)))
-                      for c in range(3)],
-            "error_centred": [float(1000 * np.sqrt(np.mean((centred_r - centred_t)[..., c] ** 2)))
-                              for c in range(3)]},
-        "lip_gap_r": r,
-        "lip_gap_range_mm": [float(1000 * np.ptp(gap_t)), float(1000 * np.ptp(gap_r))],
-    }
+    truth = Truth(vertices=clip.vertices, template=clip.template, pose=clip.pose,
+                  scale=clip.motion.scale, px_per_m=clip.px_per_m)
+    return _compare(truth, vertices, template, pose, valid, lips, gap_vertices, landmarks)
