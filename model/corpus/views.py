@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_dir
+from stylespeaker.common.progress import Progress
 
 VIEWS_DIR = "reference_views"
 VIEWS_META = "views.json"
@@ -44,7 +44,6 @@ FORMAT = "stylespeaker-reference-views"
 VERSION = 1
 
 #: progress(stage, done, total); stage "views".
-Progress = Callable[[str, int, int], None]
 
 _WORKER: dict[str, Any] = {}
 
