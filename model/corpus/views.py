@@ -43,8 +43,6 @@ VIEWS_META = "views.json"
 FORMAT = "stylespeaker-reference-views"
 VERSION = 1
 
-#: progress(stage, done, total); stage "views".
-
 _WORKER: dict[str, Any] = {}
 
 
