@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -221,6 +221,49 @@ def _apply_dt(E: Tensor, a: Tensor, b: Tensor, c: Tensor) -> Tensor:
     return out
 
 
+@dataclass(frozen=True)
+class _Smoothness:
+    """The second-difference operator D at the frame times and a bound on its spectrum.
+
+    Attributes:
+        a, b, c: (T-2,) coefficients of D (see :func:`second_difference`).
+        om: (T-2,) integration weights ω'.
+        q_max: upper bound of λmax(Dᵀ Ω D) (Gershgorin), for the FISTA step size.
+    """
+
+    a: Tensor
+    b: Tensor
+    c: Tensor
+    om: Tensor
+    q_max: float
+
+    @classmethod
+    def at(cls, times: Tensor, dt_ref: float) -> _Smoothness:
+        a, b, c, om = second_difference(times, dt_ref)
+        # Gershgorin bound of λmax(Dᵀ Ω D): row sums of |D|ᵀ Ω |D|
+        absd = (a.abs(), b.abs(), c.abs())
+        rows = _apply_dt((om * (absd[0] + absd[1] + absd[2]))[:, None], *absd)
+        return cls(a, b, c, om, float(rows.max()))
+
+    def dtd(self, Y: Tensor) -> Tensor:
+        """Dᵀ Ω D Y for Y (T, K) → (T, K): the penalty's gradient before the metric."""
+        a, b, c = self.a, self.b, self.c
+        return _apply_dt(self.om[:, None] * _apply_d(Y, a, b, c), a, b, c)
+
+
+def _fista(gradient: Callable[[Tensor], Tensor], x: Tensor, lo: Tensor, hi: Tensor,
+           L: Tensor | float, iters: int) -> Tensor:
+    """``iters`` FISTA steps (accelerated projected gradient, step 1 / L) from ``x``, which
+    lies within the box lo ≤ x ≤ hi; returns the last iterate."""
+    y, tk = x, 1.0
+    for _ in range(iters):
+        x_new = (y - gradient(y) / L).clamp(lo, hi)
+        t_new = (1 + (1 + 4 * tk * tk) ** 0.5) / 2
+        y = x_new + ((tk - 1) / t_new) * (x_new - x)
+        x, tk = x_new, t_new
+    return x
+
+
 def smoothness_weight(smooth_hz: float | None, dt_ref: float) -> float:
     """λ of the penalty ``λ Σ ω |D c|²_H`` whose response at ``smooth_hz`` is -6 dB (½).
 
@@ -272,32 +315,23 @@ def smooth_bounded_fit(H: Tensor, G: Tensor, lo: Tensor, hi: Tensor, frame_weigh
         (T, K) coefficients.
     """
     T = G.shape[0]
-    smooth = lam > 0 and T >= 3
+    sm = _Smoothness.at(times.to(G), dt_ref) if lam > 0 and T >= 3 else None
     h_max = torch.linalg.eigvalsh(H).max().clamp_min(1e-30)
-    if smooth:
-        a, b, c, om = second_difference(times.to(G), dt_ref)
-        # Gershgorin bound of λmax(Dᵀ Ω D): row sums of |D|ᵀ Ω |D|
-        absd = (a.abs(), b.abs(), c.abs())
-        rows = _apply_dt((om * (absd[0] + absd[1] + absd[2]))[:, None], *absd)
-        q_max = float(rows.max())
-    else:
-        q_max = 0.0
+    q_max = sm.q_max if sm is not None else 0.0
     w = frame_weights.to(G)[:, None]
     L = (h_max + ridge) * float(w.max()) + lam * h_max * q_max
     wn = w / w.sum()
     Gc = G - (wn * G).sum(0) if free_template else G
-    x = (x0 if x0 is not None else torch.zeros_like(G)).clamp(lo, hi)
-    y, tk = x, 1.0
-    for _ in range(iters):
+
+    def gradient(y: Tensor) -> Tensor:
         yc = y - (wn * y).sum(0) if free_template else y
         grad = w * (yc @ H - Gc + ridge * y)
-        if smooth:
-            grad = grad + lam * _apply_dt(om[:, None] * _apply_d(y, a, b, c), a, b, c) @ H
-        x_new = (y - grad / L).clamp(lo, hi)
-        t_new = (1 + (1 + 4 * tk * tk) ** 0.5) / 2
-        y = x_new + ((tk - 1) / t_new) * (x_new - x)
-        x, tk = x_new, t_new
-    return x
+        if sm is not None:
+            grad = grad + lam * sm.dtd(y) @ H
+        return grad
+
+    x = (x0 if x0 is not None else torch.zeros_like(G)).clamp(lo, hi)
+    return _fista(gradient, x, lo, hi, L, iters)
 
 
 # --------------------------------------------------------------------------------- rotations
@@ -466,6 +500,65 @@ def _template_given(X: Tensor, G: Tensor, frame_weights: Tensor, expression: Ten
 
 # ------------------------------------------------------------------ rig fit in the image
 
+class _RigSystem:
+    """The data term of :func:`projected_rig_fit` assembled for fixed X, G (see there).
+
+    Holds the per-frame Hessians and right-hand sides of the coefficients and, per vertex
+    group, what the exact elimination of the template needs (each group's eigenbasis of
+    Ḡ = Σ ω_t G_t), so that a FISTA step never forms a (T, V) product.
+
+    Attributes:
+        Ht: (T, K, K) per-frame data Hessians Σ_v w_v S_vᵀ G_t S_v.
+        b: (T, K) right-hand sides Σ_v w_v S_vᵀ G_t x_tv.
+    """
+
+    def __init__(self, X: Tensor, G: Tensor, w: Tensor, shapes: Tensor, vertex_weights: Tensor,
+                 template_ref: Tensor, template_prior: float, group: Tensor) -> None:
+        T, V, _ = X.shape
+        K = shapes.shape[0]
+        self.V, self.K, self.vertex_weights = V, K, vertex_weights
+        self._like = X
+        groups = [torch.nonzero(group == g).flatten() for g in range(G.shape[1])]
+        Sw = shapes * vertex_weights[None, :, None]
+        Ht = X.new_zeros(T, K, K)
+        b = X.new_zeros(T, K)
+        rhs0 = template_prior * template_ref
+        dinv = X.new_zeros(V, 3)  # in each group's eigenbasis of Ḡ
+        parts = []
+        for g, idx in enumerate(groups):
+            Gg = G[:, g]
+            Mab = torch.einsum("kva,lvb->abkl", Sw[:, idx], shapes[:, idx])  # (3, 3, K, K)
+            Ht = Ht + torch.einsum("tab,abkl->tkl", Gg, Mab)
+            GX = torch.einsum("tab,tvb->tva", Gg, X[:, idx])
+            b = b + torch.einsum("kva,tva->tk", Sw[:, idx], GX)
+            ev, U = torch.linalg.eigh(torch.einsum("t,tab->ab", w, Gg))
+            vw = vertex_weights[idx]
+            dinv[idx] = 1.0 / (vw[:, None] * ev[None] + template_prior)
+            rhs0 = rhs0.index_add(0, idx, vw[:, None] * torch.einsum("t,tva->va", w, GX))
+            parts.append((idx, U, (w[:, None, None] * Gg).reshape(T, 9), Gg.reshape(T, 9),
+                          shapes[:, idx].permute(1, 0, 2).reshape(len(idx), 3 * K),  # [v, (k, b)]
+                          Sw[:, idx].permute(0, 2, 1).reshape(3 * K, len(idx))))  # [(k, a), v]
+        self.Ht, self.b, self._rhs0, self._dinv, self._parts = Ht, b, rhs0, dinv, parts
+
+    def template_of(self, Y: Tensor) -> Tensor:
+        """The optimal template (V, 3) for the coefficients Y (T, K)."""
+        K = self.K
+        tau = self._like.new_zeros(self.V, 3)
+        for idx, U, wG9, _, S_vkb, _ in self._parts:
+            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
+            rhs = self._rhs0[idx] - self.vertex_weights[idx, None] * (S_vkb @ Q)
+            tau[idx] = ((rhs @ U) * self._dinv[idx]) @ U.T
+        return tau
+
+    def cross(self, Y: Tensor) -> Tensor:
+        """Σ_v w_v S_vᵀ G_t τ_v(Y) per frame: the template's part of the gradient (T, K)."""
+        tau = self.template_of(Y)
+        out = Y.new_zeros(Y.shape)
+        for idx, _, _, G9, _, Sw_kav in self._parts:
+            out = out + G9 @ (Sw_kav @ tau[idx]).reshape(self.K, 9).T  # N [k, (a, b)]
+        return out
+
+
 def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tensor,
                       vertex_weights: Tensor, lo: Tensor, hi: Tensor, ridge: Tensor,
                       template_ref: Tensor, template_prior: float, times: Tensor,
@@ -512,67 +605,24 @@ def projected_rig_fit(X: Tensor, G: Tensor, frame_weights: Tensor, shapes: Tenso
         G = G[:, None]
     if group is None:
         group = torch.zeros(V, dtype=torch.long, device=X.device)
-    groups = [torch.nonzero(group == g).flatten() for g in range(G.shape[1])]
-    K = shapes.shape[0]
-    Sw = shapes * vertex_weights[None, :, None]
-    Ht = X.new_zeros(T, K, K)  # per-frame data Hessians
-    b = X.new_zeros(T, K)
-    rhs0 = template_prior * template_ref
-    dinv = X.new_zeros(V, 3)  # in each group's eigenbasis of Ḡ
-    parts = []
-    for g, idx in enumerate(groups):
-        Gg = G[:, g]
-        Mab = torch.einsum("kva,lvb->abkl", Sw[:, idx], shapes[:, idx])  # (3, 3, K, K)
-        Ht = Ht + torch.einsum("tab,abkl->tkl", Gg, Mab)
-        GX = torch.einsum("tab,tvb->tva", Gg, X[:, idx])
-        b = b + torch.einsum("kva,tva->tk", Sw[:, idx], GX)
-        ev, U = torch.linalg.eigh(torch.einsum("t,tab->ab", w, Gg))
-        vw = vertex_weights[idx]
-        dinv[idx] = 1.0 / (vw[:, None] * ev[None] + template_prior)
-        rhs0 = rhs0.index_add(0, idx, vw[:, None] * torch.einsum("t,tva->va", w, GX))
-        parts.append((idx, U, (w[:, None, None] * Gg).reshape(T, 9), Gg.reshape(T, 9),
-                      shapes[:, idx].permute(1, 0, 2).reshape(len(idx), 3 * K),  # [v, (k, b)]
-                      Sw[:, idx].permute(0, 2, 1).reshape(3 * K, len(idx))))  # [(k, a), v]
+    rig = _RigSystem(X, G, w, shapes, vertex_weights, template_ref, template_prior, group)
+    Ht, b = rig.Ht, rig.b
     Hbar = torch.einsum("t,tkl->kl", w, Ht) / w.sum()
-    smooth = lam > 0 and T >= 3
-    if smooth:
-        a, bb, c, om = second_difference(times.to(X), dt_ref)
-        absd = (a.abs(), bb.abs(), c.abs())
-        rows = _apply_dt((om * (absd[0] + absd[1] + absd[2]))[:, None], *absd)
-        q_max = float(rows.max())
-    else:
-        q_max = 0.0
+    sm = _Smoothness.at(times.to(X), dt_ref) if lam > 0 and T >= 3 else None
+    q_max = sm.q_max if sm is not None else 0.0
     h_t = torch.linalg.eigvalsh(Ht).amax(-1)
     L = float((w * (h_t + ridge.max())).max()) \
         + lam * q_max * float(torch.linalg.eigvalsh(Hbar).max())
 
-    def template_of(Y: Tensor) -> Tensor:
-        tau = X.new_zeros(V, 3)
-        for idx, U, wG9, _, S_vkb, _ in parts:
-            Q = (Y.T @ wG9).reshape(K, 3, 3).transpose(1, 2).reshape(3 * K, 3)  # [(k, b), a]
-            rhs = rhs0[idx] - vertex_weights[idx, None] * (S_vkb @ Q)
-            tau[idx] = ((rhs @ U) * dinv[idx]) @ U.T
-        return tau
-
-    def cross(Y: Tensor) -> Tensor:
-        """Σ_v w_v S_vᵀ G_t τ_v(Y) per frame: the template's part of the gradient (T, K)."""
-        tau = template_of(Y)
-        out = Y.new_zeros(Y.shape)
-        for idx, _, _, G9, _, Sw_kav in parts:
-            out = out + G9 @ (Sw_kav @ tau[idx]).reshape(K, 9).T  # N [k, (a, b)]
-        return out
+    def gradient(y: Tensor) -> Tensor:
+        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + rig.cross(y) - b + ridge * y)
+        if sm is not None:
+            grad = grad + lam * sm.dtd(y) @ Hbar
+        return grad
 
     x = (x0 if x0 is not None else torch.zeros_like(b)).clamp(lo, hi)
-    y, tk = x, 1.0
-    for _ in range(iters):
-        grad = w[:, None] * ((Ht * y[:, None, :]).sum(-1) + cross(y) - b + ridge * y)
-        if smooth:
-            grad = grad + lam * _apply_dt(om[:, None] * _apply_d(y, a, bb, c), a, bb, c) @ Hbar
-        x_new = (y - grad / L).clamp(lo, hi)
-        t_new = (1 + (1 + 4 * tk * tk) ** 0.5) / 2
-        y = x_new + ((tk - 1) / t_new) * (x_new - x)
-        x, tk = x_new, t_new
-    return template_of(x), x
+    x = _fista(gradient, x, lo, hi, L, iters)
+    return rig.template_of(x), x
 
 
 # ---------------------------------------------------------------------------------- the fit
@@ -638,17 +688,57 @@ def fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None 
         return _fit_track(landmarks, valid, times, face_model, options or FitOptions(), dev)
 
 
-def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None,
-               times: np.ndarray | Tensor | None, face_model: FaceModel | None,
-               opt: FitOptions, dev: torch.device) -> FitResult:
-    dtype = torch.float64 if dev.type == "cpu" else torch.float32
-    fm = face_model if face_model is not None else load_face_model()
+@dataclass
+class _Problem:
+    """What stays fixed through the fit of one track (torch, on the fit's device and dtype).
+
+    Attributes:
+        P: (T, V, 3) the landmarks of the model's vertices (image pixels).
+        ok: (T,) bool, detected frames.
+        tt: (T,) frame times (s).
+        template0: (V, 3) the model template (metres); shapes: (K, V, 3); lo, hi: (K,) bounds.
+        stable: (N,) the pose points (vertex indices); Ps: (T, N, 3) their landmarks.
+        w_v: (V,) data weight per vertex (lips ``lip_weight``).
+        axis_w: (3,) image-axis weights (1, 1, ``z_weight``).
+        ridge: (K,) ρ (absolute); fw: (T,) ω_t; mu: μ (absolute).
+        dt_ref, lam: the median frame interval (s) and the smoothness weight λ.
+        group_axes, group: the image-axis weights of each vertex group (the rest, the lips)
+            and each vertex's group (None: one group).
+    """
+
+    P: Tensor
+    ok: Tensor
+    tt: Tensor
+    template0: Tensor
+    shapes: Tensor
+    lo: Tensor
+    hi: Tensor
+    stable: Tensor
+    Ps: Tensor
+    w_v: Tensor
+    axis_w: Tensor
+    ridge: Tensor
+    fw: Tensor
+    mu: float
+    dt_ref: float
+    lam: float
+    group_axes: list[Tensor]
+    group: Tensor | None
+
+
+#: A pose of every frame: R (T, 3, 3), s_t (T,), t (T, 3); see the module docstring.
+_Pose = tuple[Tensor, Tensor, Tensor]
+
+
+def _inputs(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None,
+            times: np.ndarray | Tensor | None, V: int, dev: torch.device,
+            dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """Checked inputs of :func:`fit_track` as tensors: P (T, V, 3), ok (T,), times (T,)."""
     lm = torch.as_tensor(np.asarray(landmarks) if not isinstance(landmarks, Tensor)
                          else landmarks).to(dev, dtype)
     if lm.dim() != 3 or lm.shape[2] != 3:
         raise ValueError(f"landmarks must be (T, L, 3), got {tuple(lm.shape)}")
     T, L, _ = lm.shape
-    V = fm.num_vertices
     if V > L:
         raise ValueError(f"the face model has {V} vertices but only {L} landmarks are given")
     if T < 2:
@@ -659,95 +749,121 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
         raise ValueError("no valid frame")
     tt = (torch.arange(T, dtype=torch.float64) / 30.0 if times is None
           else torch.as_tensor(np.asarray(times, dtype=np.float64))).to(dev, dtype)
+    return lm[:, :V], ok, tt
 
-    P = lm[:, :V]
+
+def _problem(fm: FaceModel, opt: FitOptions, P: Tensor, ok: Tensor, tt: Tensor) -> _Problem:
+    """The weights, pose points, ridge and smoothness of the fit (see :class:`FitOptions`)."""
+    dev, dtype = P.device, P.dtype
+    V = P.shape[1]
     template0 = fm.template.to(dev, dtype)
     shapes = fm.shapes.to(dev, dtype)
     bounds = torch.as_tensor(fm.arrays.shape_bounds).to(dev, dtype)
-    lo, hi = bounds[:, 0], bounds[:, 1]
     pose_idx = fm.regions["stable"]
     for name in opt.pose_regions:
         pose_idx = np.union1d(pose_idx, fm.regions[name])
     stable = torch.as_tensor(pose_idx, device=dev)
+    lips = torch.as_tensor(fm.regions["lips"], device=dev)
     w_v = torch.ones(V, dtype=dtype, device=dev)
-    w_v[torch.as_tensor(fm.regions["lips"], device=dev)] = opt.lip_weight
-    Ps = P[:, stable]
+    w_v[lips] = opt.lip_weight
     axis_w = torch.tensor([1.0, 1.0, opt.z_weight], dtype=dtype, device=dev)
-
-    # 1. per-frame similarity (3-D Umeyama), one scale per video: the initial pose
-    _, s_um, _ = similarity_align(template0[stable].expand(T, -1, -1), Ps)
-    scale = float(s_um[ok].median())
-    R, t = _rigid_with_scale(template0[stable], Ps, scale)
-    s_t = torch.full((T,), scale, dtype=dtype, device=dev)
-    # 2. the pose from the image (x, y; z down-weighted) against the model's stable points
-    R, s_t, t = refine_pose(template0[stable], Ps, R, s_t, axis_w, ok, opt.pose_iters,
-                            opt.frame_scale)
-    scale = float(s_t[ok].median())
-
     H3 = torch.einsum("kva,lva->kl", shapes * w_v[None, :, None], shapes)
     rare = torch.tensor([n in opt.rare_shapes for n in fm.shape_names], device=dev)
     hmean = float(torch.diagonal(H3).mean())
     ridge = opt.ridge * hmean * torch.where(rare, opt.rare_ridge, 1.0).to(dtype)
     dt_ref = float((tt[1:] - tt[:-1]).median())
-    lam = smoothness_weight(opt.smooth_hz, dt_ref)
     fw = torch.where(ok, 1.0, opt.invalid_weight).to(dtype)
-    mu = opt.template_prior * float(fw.sum())
     lip_axes = torch.tensor(opt.lip_axis_weights, dtype=dtype, device=dev)
+    group: Tensor | None = None
     if bool((lip_axes == 1).all()):
-        group_axes, group = [axis_w], None
+        group_axes = [axis_w]
     else:
         group_axes = [axis_w, axis_w * lip_axes]
         group = torch.zeros(V, dtype=torch.long, device=dev)
-        group[torch.as_tensor(fm.regions["lips"], device=dev)] = 1
+        group[lips] = 1
+    return _Problem(P=P, ok=ok, tt=tt, template0=template0, shapes=shapes, lo=bounds[:, 0],
+                    hi=bounds[:, 1], stable=stable, Ps=P[:, stable], w_v=w_v, axis_w=axis_w,
+                    ridge=ridge, fw=fw, mu=opt.template_prior * float(fw.sum()), dt_ref=dt_ref,
+                    lam=smoothness_weight(opt.smooth_hz, dt_ref), group_axes=group_axes,
+                    group=group)
 
-    def solve(iters: int, C0: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-        X = _to_canonical(P, R, s_t, t)
-        G = torch.stack([torch.einsum("tai,a,taj->tij", R, aw, R) for aw in group_axes], 1)
-        tau, C = projected_rig_fit(X, G, fw, shapes, w_v, lo, hi, ridge, template0, mu, tt,
-                                   lam, dt_ref, iters, C0, group=group)
-        return X, tau, C
 
-    # 3-4. speaker template + expressions, pose re-solved against the speaker's face
-    C = None
-    for _ in range(max(0, opt.pose_rounds)):
-        _, template, C = solve(opt.iters, C)
-        model = template[stable] + torch.einsum("tk,kvc->tvc", C, shapes[:, stable])
-        expr = model - template[stable]
-        pw = None
-        if opt.pose_reweight:
-            q = s_t[:, None, None] * torch.einsum("tij,tnj->tni", R, model) + t[:, None]
-            r2 = ((q - Ps)[..., :2] ** 2).sum(-1)[ok].mean(0)
-            pw = 1.0 / (r2 + opt.pose_noise_px ** 2)
-        for _ in range(max(1, opt.shape_rounds)):
-            R, s_t, t = refine_pose(model, Ps, R, s_t, axis_w, ok, opt.pose_iters,
-                                    opt.frame_scale, pw)
-            # the pose points' own 3-D shape given the poses (structure from motion)
-            Xs = _to_canonical(Ps, R, s_t, t)
-            Gs = torch.einsum("tai,a,taj->tij", R, axis_w, R)
-            model = _template_given(Xs, Gs, fw, expr, w_v[stable], mu, template0[stable]) \
-                + expr
-    # 5. final: template and coefficients of all frames jointly, with the smoothness term
-    X, template, C = solve(opt.smooth_iters, C)
-    scale = float(s_t[ok].median())
+def _initial_pose(pb: _Problem, opt: FitOptions) -> _Pose:
+    """Steps 1-2: per-frame similarity (3-D Umeyama) of the template's pose points, one scale
+    per video, then the pose from the image (x, y; z down-weighted)."""
+    T = pb.P.shape[0]
+    model = pb.template0[pb.stable]
+    _, s_um, _ = similarity_align(model.expand(T, -1, -1), pb.Ps)
+    scale = float(s_um[pb.ok].median())
+    R, t = _rigid_with_scale(model, pb.Ps, scale)
+    s_t = torch.full((T,), scale, dtype=pb.P.dtype, device=pb.P.device)
+    return refine_pose(model, pb.Ps, R, s_t, pb.axis_w, pb.ok, opt.pose_iters, opt.frame_scale)
+
+
+def _solve(pb: _Problem, pose: _Pose, iters: int,
+           C0: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """Template and coefficients through the pose (:func:`projected_rig_fit`).
+
+    Returns:
+        X (T, V, 3) the canonical landmarks, template (V, 3), coefficients (T, K).
+    """
+    R, s_t, t = pose
+    X = _to_canonical(pb.P, R, s_t, t)
+    G = torch.stack([torch.einsum("tai,a,taj->tij", R, aw, R) for aw in pb.group_axes], 1)
+    tau, C = projected_rig_fit(X, G, pb.fw, pb.shapes, pb.w_v, pb.lo, pb.hi, pb.ridge,
+                               pb.template0, pb.mu, pb.tt, pb.lam, pb.dt_ref, iters, C0,
+                               group=pb.group)
+    return X, tau, C
+
+
+def _repose(pb: _Problem, opt: FitOptions, pose: _Pose, template: Tensor, C: Tensor) -> _Pose:
+    """Step 4: the pose re-solved against the speaker's face with each frame's expression,
+    alternated with the pose points' own 3-D shape; pose points reweighted by consistency."""
+    R, s_t, t = pose
+    stable, Ps, ok = pb.stable, pb.Ps, pb.ok
+    model = template[stable] + torch.einsum("tk,kvc->tvc", C, pb.shapes[:, stable])
+    expr = model - template[stable]
+    pw = None
+    if opt.pose_reweight:
+        q = s_t[:, None, None] * torch.einsum("tij,tnj->tni", R, model) + t[:, None]
+        r2 = ((q - Ps)[..., :2] ** 2).sum(-1)[ok].mean(0)
+        pw = 1.0 / (r2 + opt.pose_noise_px ** 2)
+    for _ in range(max(1, opt.shape_rounds)):
+        R, s_t, t = refine_pose(model, Ps, R, s_t, pb.axis_w, ok, opt.pose_iters,
+                                opt.frame_scale, pw)
+        # the pose points' own 3-D shape given the poses (structure from motion)
+        Xs = _to_canonical(Ps, R, s_t, t)
+        Gs = torch.einsum("tai,a,taj->tij", R, pb.axis_w, R)
+        model = _template_given(Xs, Gs, pb.fw, expr, pb.w_v[stable], pb.mu,
+                                pb.template0[stable]) + expr
+    return R, s_t, t
+
+
+def _result(pb: _Problem, opt: FitOptions, pose: _Pose, X: Tensor, template: Tensor,
+            C: Tensor) -> FitResult:
+    """Step 5's rest rule, the optional residual and the outputs (numpy)."""
+    R, s_t, t = pose
+    T, dtype, dev = X.shape[0], X.dtype, X.device
+    scale = float(s_t[pb.ok].median())
     # The rest face: every shape at its lower bound in at least one detected frame (moves a
     # constant between template and rig; the vertices are unchanged). Taken on the smoothed
     # curves, whose minimum is far less biased by landmark noise than per-frame fits.
-    rest = C[ok].min(0).values - lo
-    template = template + torch.einsum("k,kvc->vc", rest, shapes)
+    rest = C[pb.ok].min(0).values - pb.lo
+    template = template + torch.einsum("k,kvc->vc", rest, pb.shapes)
     C = C - rest
 
-    rig = template + torch.einsum("tk,kvc->tvc", C, shapes)
+    rig = template + torch.einsum("tk,kvc->tvc", C, pb.shapes)
     proj = s_t[:, None, None] * torch.einsum("tij,tnj->tni", R, rig) + t[:, None]
-    rmse = ((proj[..., :2] - P[..., :2]) ** 2).sum(-1).mean(-1).sqrt()
+    rmse = ((proj[..., :2] - pb.P[..., :2]) ** 2).sum(-1).mean(-1).sqrt()
     residual = None
     verts = rig
     if opt.residual:
         residual = opt.residual_shrink * (X - rig)
         verts = rig + residual
-    pose = torch.zeros(T, 4, 4, dtype=dtype, device=dev)
-    pose[:, :3, :3] = s_t[:, None, None] * R
-    pose[:, :3, 3] = t
-    pose[:, 3, 3] = 1.0
+    pose4 = torch.zeros(T, 4, 4, dtype=dtype, device=dev)
+    pose4[:, :3, :3] = s_t[:, None, None] * R
+    pose4[:, :3, 3] = t
+    pose4[:, 3, 3] = 1.0
     flip = torch.as_tensor(CANONICAL_TO_IMAGE, dtype=dtype, device=dev)
     head = rotation_angle_deg(flip @ R)  # flip⁻¹ = flip: the head's own rotation
 
@@ -755,8 +871,27 @@ def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None
         return x.detach().to("cpu", torch.float32).numpy()
 
     return FitResult(
-        vertices=f32(verts), template=f32(template), coefficients=f32(C), pose=f32(pose),
+        vertices=f32(verts), template=f32(template), coefficients=f32(C), pose=f32(pose4),
         rotation=R.cpu().double().numpy(), translation=t.cpu().double().numpy(),
         scale=scale, frame_scales=s_t.cpu().double().numpy(),
         residual=None if residual is None else f32(residual),
         rmse_px=rmse.cpu().double().numpy(), head_rotation_deg=head.cpu().double().numpy())
+
+
+def _fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None,
+               times: np.ndarray | Tensor | None, face_model: FaceModel | None,
+               opt: FitOptions, dev: torch.device) -> FitResult:
+    """:func:`fit_track` with the options resolved, inside its thread setting."""
+    dtype = torch.float64 if dev.type == "cpu" else torch.float32
+    fm = face_model if face_model is not None else load_face_model()
+    P, ok, tt = _inputs(landmarks, valid, times, fm.num_vertices, dev, dtype)
+    pb = _problem(fm, opt, P, ok, tt)
+    pose = _initial_pose(pb, opt)
+    # 3-4. speaker template + expressions, pose re-solved against the speaker's face
+    C = None
+    for _ in range(max(0, opt.pose_rounds)):
+        _, template, C = _solve(pb, pose, opt.iters, C)
+        pose = _repose(pb, opt, pose, template, C)
+    # 5. final: template and coefficients of all frames jointly, with the smoothness term
+    X, template, C = _solve(pb, pose, opt.smooth_iters, C)
+    return _result(pb, opt, pose, X, template, C)

@@ -387,6 +387,132 @@ def _fill(lm: np.ndarray, found: np.ndarray, times: np.ndarray) -> None:
     lm[miss] = (1.0 - w) * lm[i0] + w * lm[i1]
 
 
+class _FaceTrack:
+    """Which of a frame's faces continues the track (see the module docstring).
+
+    The largest face starts the track; after that, the face nearest the last accepted one.
+    Within a short loss (≤ ``interp_gap_s``) a face far from the track is someone else and is
+    skipped; after a longer loss the nearest face re-acquires the track (with a warning).
+    """
+
+    def __init__(self, interp_gap_s: float) -> None:
+        self.interp_gap_s = interp_gap_s
+        self.last_c: np.ndarray | None = None  # centroid of the last accepted face
+        self.last_s = 0.0  # its size
+        self.last_t = -np.inf
+        self.warnings: list[str] = []
+
+    def pick(self, faces: list[np.ndarray], t: float) -> np.ndarray | None:
+        """The face of frame time ``t`` (s) that continues the track, or None."""
+        pick: np.ndarray | None = None
+        if len(faces) == 1 and self.last_c is None:
+            pick = faces[0]
+        elif faces:
+            k = self._choose([_centre_size(f) for f in faces], t)
+            if k >= 0:
+                pick = faces[k]
+        if pick is not None:
+            self.last_c, self.last_s = _centre_size(pick)
+            self.last_t = t
+        return pick
+
+    def _choose(self, cs: list[tuple[np.ndarray, float]], t: float) -> int:
+        if self.last_c is None:  # the start of the track: the largest face
+            return int(np.argmax([s for _, s in cs]))
+        dist = [float(np.linalg.norm(c - self.last_c)) for c, _ in cs]
+        k = int(np.argmin(dist))
+        # Within a short gap, a face far from the track is someone else: skip it.
+        # After a longer loss the nearest face re-acquires the track.
+        if dist[k] > 1.5 * self.last_s and t - self.last_t <= self.interp_gap_s:
+            return -1
+        if dist[k] > 1.5 * self.last_s:
+            self.warnings.append(f"the track was re-acquired at {t:.2f} s, "
+                                 f"{t - self.last_t:.2f} s after it was lost and far from "
+                                 "there; it may be another person")
+        return k
+
+
+@dataclass
+class _Scan:
+    """What one pass of the landmarker over the frames saw."""
+
+    picks: list[np.ndarray | None]  # the tracked face per frame
+    times: list[float]
+    size: tuple[int, int]  # (width, height)
+    n_faces_max: int
+    warnings: list[str]
+
+
+def _scan(frames: Iterable[tuple[float, np.ndarray]], lmk: FaceLandmarker,
+          interp_gap_s: float) -> _Scan:
+    """Run the landmarker over the frames (reset first) and follow one face."""
+    lmk.reset()
+    track = _FaceTrack(interp_gap_s)
+    picks: list[np.ndarray | None] = []
+    times: list[float] = []
+    n_faces_max = 0
+    size: tuple[int, int] = (0, 0)
+    for t, frame in frames:
+        if not times:
+            size = (int(frame.shape[1]), int(frame.shape[0]))
+        faces, counted = lmk.process(frame)
+        n_faces_max = max(n_faces_max, counted, len(faces))
+        times.append(float(t))
+        picks.append(track.pick(faces, t))
+    return _Scan(picks, times, size, n_faces_max, track.warnings)
+
+
+def _gaps(found: np.ndarray, t_arr: np.ndarray, src: str, interp_gap_s: float,
+          fail_gap_s: float | None, warnings: list[str]) -> list[tuple[float, float]]:
+    """(start_s, end_s) of each run without the face; long ones warned about (appended to
+    ``warnings``) or, over ``fail_gap_s``, refused."""
+    T = len(found)
+    dt = float(np.median(np.diff(t_arr))) if T > 1 else 0.0
+    gaps: list[tuple[float, float]] = []
+    for a, b in _find_gaps(found):
+        end = float(t_arr[b]) if b < T else float(t_arr[-1]) + dt
+        gaps.append((float(t_arr[a]), end))
+        length = end - float(t_arr[a])
+        if fail_gap_s is not None and length > fail_gap_s:
+            raise InputError(src, f"the face is lost for {length:.2f} s "
+                                  f"({t_arr[a]:.2f}-{end:.2f} s), longer than {fail_gap_s:g} s")
+        if length > interp_gap_s + 1e-9:
+            warnings.append(f"the face is lost for {length:.2f} s ({t_arr[a]:.2f}-{end:.2f} s); "
+                            "those frames are interpolated and marked invalid")
+    return gaps
+
+
+def _assemble(scan: _Scan, src: str, interp_gap_s: float, fail_gap_s: float | None,
+              min_detection_rate: float) -> LandmarkTrack:
+    """The LandmarkTrack of a scan: refusals, interpolated gaps, warnings."""
+    out = scan.picks
+    T = len(out)
+    if T == 0:
+        raise InputError(src, "no video frame")
+    found = np.array([f is not None for f in out], dtype=bool)
+    n_found = int(found.sum())
+    if n_found == 0:
+        raise InputError(src, "no face found (faces narrower than about 1/10 of the frame are "
+                              "missed)")
+    rate = n_found / T
+    if rate < min_detection_rate:
+        raise InputError(src, f"a face was found in only {int(100 * rate)} % of frames "
+                              f"(< {round(100 * min_detection_rate)} %)")
+    t_arr = np.asarray(scan.times, dtype=np.float64)
+    lm = np.zeros((T, N_LANDMARKS, 3), np.float32)
+    lm[found] = np.stack([f for f in out if f is not None])
+    _fill(lm, found, t_arr)
+    warnings = scan.warnings
+    gaps = _gaps(found, t_arr, src, interp_gap_s, fail_gap_s, warnings)
+    n_faces_max = scan.n_faces_max
+    if n_faces_max >= 2:
+        warnings.insert(0, f"several faces seen (up to {n_faces_max} in a frame); following "
+                           "one track: the largest face at the start, then the nearest")
+    return LandmarkTrack(landmarks=lm, valid=found, times=t_arr, image_size=scan.size,
+                         detection_rate=rate, gaps=gaps, n_faces_max=max(n_faces_max, 1),
+                         warnings=warnings, interp_gap_s=interp_gap_s, source=src)
+
+
 def track_landmarks(frames: Iterable[tuple[float, np.ndarray]], *,
                     source: str | os.PathLike[str] = "<frames>",
                     landmarker: FaceLandmarker | None = None, max_faces: int = 2,
@@ -414,85 +540,11 @@ def track_landmarks(frames: Iterable[tuple[float, np.ndarray]], *,
     lmk = FaceLandmarker(max_faces=max_faces, mirror=mirror) if own else landmarker
     assert lmk is not None
     try:
-        lmk.reset()
-        out: list[np.ndarray | None] = []
-        times: list[float] = []
-        warnings: list[str] = []
-        n_faces_max = 0
-        size: tuple[int, int] = (0, 0)
-        last_c: np.ndarray | None = None  # centroid of the last accepted face
-        last_s = 0.0  # its size
-        last_t = -np.inf
-        for t, frame in frames:
-            if not times:
-                size = (int(frame.shape[1]), int(frame.shape[0]))
-            faces, counted = lmk.process(frame)
-            n_faces_max = max(n_faces_max, counted, len(faces))
-            times.append(float(t))
-            pick: np.ndarray | None = None
-            if len(faces) == 1 and last_c is None:
-                pick = faces[0]
-            elif faces:
-                cs = [_centre_size(f) for f in faces]
-                if last_c is None:  # the start of the track: the largest face
-                    k = int(np.argmax([s for _, s in cs]))
-                else:
-                    dist = [float(np.linalg.norm(c - last_c)) for c, _ in cs]
-                    k = int(np.argmin(dist))
-                    # Within a short gap, a face far from the track is someone else: skip it.
-                    # After a longer loss the nearest face re-acquires the track.
-                    if dist[k] > 1.5 * last_s and t - last_t <= interp_gap_s:
-                        k = -1
-                    elif dist[k] > 1.5 * last_s:
-                        warnings.append(f"the track was re-acquired at {t:.2f} s, "
-                                        f"{t - last_t:.2f} s after it was lost and far from "
-                                        "there; it may be another person")
-                if k >= 0:
-                    pick = faces[k]
-            if pick is not None:
-                last_c, last_s = _centre_size(pick)
-                last_t = t
-            out.append(pick)
+        scan = _scan(frames, lmk, interp_gap_s)
     finally:
         if own:
             lmk.close()
-
-    src = os.fspath(source)
-    T = len(out)
-    if T == 0:
-        raise InputError(src, "no video frame")
-    found = np.array([f is not None for f in out], dtype=bool)
-    n_found = int(found.sum())
-    if n_found == 0:
-        raise InputError(src, "no face found (faces narrower than about 1/10 of the frame are "
-                              "missed)")
-    rate = n_found / T
-    if rate < min_detection_rate:
-        raise InputError(src, f"a face was found in only {int(100 * rate)} % of frames "
-                              f"(< {round(100 * min_detection_rate)} %)")
-    t_arr = np.asarray(times, dtype=np.float64)
-    lm = np.zeros((T, N_LANDMARKS, 3), np.float32)
-    lm[found] = np.stack([f for f in out if f is not None])
-    _fill(lm, found, t_arr)
-
-    dt = float(np.median(np.diff(t_arr))) if T > 1 else 0.0
-    gaps: list[tuple[float, float]] = []
-    for a, b in _find_gaps(found):
-        end = float(t_arr[b]) if b < T else float(t_arr[-1]) + dt
-        gaps.append((float(t_arr[a]), end))
-        length = end - float(t_arr[a])
-        if fail_gap_s is not None and length > fail_gap_s:
-            raise InputError(src, f"the face is lost for {length:.2f} s "
-                                  f"({t_arr[a]:.2f}-{end:.2f} s), longer than {fail_gap_s:g} s")
-        if length > interp_gap_s + 1e-9:
-            warnings.append(f"the face is lost for {length:.2f} s ({t_arr[a]:.2f}-{end:.2f} s); "
-                            "those frames are interpolated and marked invalid")
-    if n_faces_max >= 2:
-        warnings.insert(0, f"several faces seen (up to {n_faces_max} in a frame); following "
-                           "one track: the largest face at the start, then the nearest")
-    return LandmarkTrack(landmarks=lm, valid=found, times=t_arr, image_size=size,
-                         detection_rate=rate, gaps=gaps, n_faces_max=max(n_faces_max, 1),
-                         warnings=warnings, interp_gap_s=interp_gap_s, source=src)
+    return _assemble(scan, os.fspath(source), interp_gap_s, fail_gap_s, min_detection_rate)
 
 
 def detect_landmarks(path: str | os.PathLike[str], *, max_frames: int | None = None,

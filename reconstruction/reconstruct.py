@@ -116,6 +116,64 @@ def _stats(x: np.ndarray) -> dict[str, float]:
             "max": float(x.max())}
 
 
+def _fit(track: LandmarkTrack, fm: FaceModel, opt: FitOptions, dev: torch.device,
+         progress: Progress | None) -> tuple[FitResult, float]:
+    """The fit stage; returns (fit, seconds)."""
+    t0 = time.perf_counter()
+    if progress is not None:
+        progress("fit", 0, 1)
+    fit = fit_track(track.landmarks, track.valid, track.times, fm, opt, device=dev)
+    fit_s = time.perf_counter() - t0
+    if progress is not None:
+        progress("fit", 1, 1)
+    return fit, fit_s
+
+
+def _output(fit: FitResult, track: LandmarkTrack, fps: float, fm: FaceModel, opt: FitOptions,
+            path: str | os.PathLike[str], progress: Progress | None
+            ) -> tuple[MeshSequence, float]:
+    """The resample stage (with the output's meta); returns (sequence, seconds)."""
+    t0 = time.perf_counter()
+    meta = {"source": os.fspath(path), "face_model": fm.model_id, "tool": "stylespeaker",
+            "tool_version": tool_version(), "image_size": list(track.image_size),
+            "scale_px_per_m": fit.scale, "fit": opt.to_dict()}
+    seq = _resample(fit, track, fps, fm.faces, tuple(fm.shape_names), meta)
+    resample_s = time.perf_counter() - t0
+    if progress is not None:
+        progress("resample", 1, 1)
+    return seq, resample_s
+
+
+def _scale_check(track: LandmarkTrack, fit: FitResult,
+                 opt: FitOptions) -> tuple[float, list[str]]:
+    """The spread of the per-frame scales (p95 / p5 − 1) and the report's warnings: the
+    landmark stage's, plus a size-change warning when one scale per video is used."""
+    warnings = list(track.warnings)
+    s_ok = fit.frame_scales[track.valid]
+    spread = float(np.percentile(s_ok, 95) / np.percentile(s_ok, 5) - 1.0)
+    if spread > 0.10 and not opt.frame_scale:
+        warnings.append(f"the face's size in the image varies by {100 * spread:.0f} % "
+                        "(the head moves toward or away from the camera); one scale per video "
+                        "is used, so the fit is less accurate where the size differs most")
+    return spread, warnings
+
+
+def _rmse_report(fit: FitResult, track: LandmarkTrack) -> dict[str, Any]:
+    """The report's ``reprojection_rmse_px`` (see docs/frontend.md)."""
+    width, height = track.image_size
+    ref = math.sqrt(REFERENCE_SIZE[0] * REFERENCE_SIZE[1] / max(1, width * height))
+    rmse_valid = fit.rmse_px[track.valid]
+    return {
+        **_stats(rmse_valid),
+        "median_at_360x288": float(np.median(rmse_valid)) * ref if rmse_valid.size
+        else float("nan"),
+        "reference_scale": ref,
+        "times_s": [round(float(x), 6) for x in track.times],
+        "per_frame": [float(x) for x in fit.rmse_px],
+        "valid": [bool(x) for x in track.valid],
+    }
+
+
 def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
                       device: str | torch.device = "auto", progress: Progress | None = None,
                       *, options: FitOptions | None = None,
@@ -163,34 +221,11 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
         raise InputError(path, SINGLE_FRAME)
 
     fm = face_model if face_model is not None else load_face_model()
-    t0 = time.perf_counter()
-    if progress is not None:
-        progress("fit", 0, 1)
-    fit = fit_track(track.landmarks, track.valid, track.times, fm, opt, device=dev)
-    fit_s = time.perf_counter() - t0
-    if progress is not None:
-        progress("fit", 1, 1)
-
-    t0 = time.perf_counter()
-    meta = {"source": os.fspath(path), "face_model": fm.model_id, "tool": "stylespeaker",
-            "tool_version": tool_version(), "image_size": list(track.image_size),
-            "scale_px_per_m": fit.scale, "fit": opt.to_dict()}
-    seq = _resample(fit, track, fps, fm.faces, tuple(fm.shape_names), meta)
-    resample_s = time.perf_counter() - t0
-    if progress is not None:
-        progress("resample", 1, 1)
-
-    width, height = track.image_size
-    ref = math.sqrt(REFERENCE_SIZE[0] * REFERENCE_SIZE[1] / max(1, width * height))
-    rmse_valid = fit.rmse_px[track.valid]
+    fit, fit_s = _fit(track, fm, opt, dev, progress)
+    seq, resample_s = _output(fit, track, fps, fm, opt, path, progress)
+    spread, warnings = _scale_check(track, fit, opt)
     dt = float(np.median(np.diff(track.times)))
-    warnings = list(track.warnings)
-    s_ok = fit.frame_scales[track.valid]
-    spread = float(np.percentile(s_ok, 95) / np.percentile(s_ok, 5) - 1.0)
-    if spread > 0.10 and not opt.frame_scale:
-        warnings.append(f"the face's size in the image varies by {100 * spread:.0f} % "
-                        "(the head moves toward or away from the camera); one scale per video "
-                        "is used, so the fit is less accurate where the size differs most")
+    width, height = track.image_size
     total_s = time.perf_counter() - t_start
     report: dict[str, Any] = {
         "source": os.fspath(path),
@@ -212,15 +247,7 @@ def reconstruct_video(path: str | os.PathLike[str], fps: float = 30.0,
         "scale_px_per_m": fit.scale,
         "scale_spread": spread,
         "head_rotation_deg": _stats(fit.head_rotation_deg),
-        "reprojection_rmse_px": {
-            **_stats(rmse_valid),
-            "median_at_360x288": float(np.median(rmse_valid)) * ref if rmse_valid.size
-            else float("nan"),
-            "reference_scale": ref,
-            "times_s": [round(float(x), 6) for x in track.times],
-            "per_frame": [float(x) for x in fit.rmse_px],
-            "valid": [bool(x) for x in track.valid],
-        },
+        "reprojection_rmse_px": _rmse_report(fit, track),
         "fit_options": opt.to_dict(),
         "timings_s": {"decode": decode_s, "landmarks": track_s - decode_s, "fit": fit_s,
                       "resample": resample_s, "total": total_s},
