@@ -554,11 +554,14 @@ def detect_landmarks(path: str | os.PathLike[str], *, max_frames: int | None = N
     """Decode a video and follow one face through it (see :func:`track_landmarks`).
 
     Returns:
-        LandmarkTrack with ``times`` from the container's timestamps.
+        LandmarkTrack with ``times`` from the container's timestamps; its ``warnings`` start
+        with the decoder's (:attr:`~.video.VideoReader.warnings`: a file that ends early).
 
     Raises:
         InputError: bad video (see ``video.py``) or the face problems of track_landmarks.
     """
     with VideoReader(path, max_frames) as reader:
-        return track_landmarks(reader, source=path, landmarker=landmarker, max_faces=max_faces,
-                               interp_gap_s=interp_gap_s, fail_gap_s=fail_gap_s, mirror=mirror)
+        track = track_landmarks(reader, source=path, landmarker=landmarker, max_faces=max_faces,
+                                interp_gap_s=interp_gap_s, fail_gap_s=fail_gap_s, mirror=mirror)
+    track.warnings = [*reader.warnings, *track.warnings]  # the decoder's (a file ending early)
+    return track

@@ -88,6 +88,7 @@ def _track(path: str | os.PathLike[str], landmarker: FaceLandmarker | None,
     with VideoReader(path) as reader:
         frames = _TimedFrames(reader, progress)
         track = track_landmarks(frames, source=path, landmarker=landmarker, mirror=mirror)
+    track.warnings = [*reader.warnings, *track.warnings]  # the decoder's (a file ending early)
     return track, frames.decode_s, time.perf_counter() - t0
 
 

@@ -17,6 +17,11 @@ Decisions for unusual input (each bad case raises :class:`InputError`, one line)
 - an mp4/mov whose index is cut off: refused; one whose frames stop before the count its index
   declares (truncated after a ``faststart`` index): refused at the end of decoding;
 - a stream that opens but yields no frame (undecodable or unsupported codec): refused;
+- a stream whose frames stop well before the frame count / duration its container declares
+  (avi, mkv, webm cut short in the middle): accepted with a warning in
+  :attr:`VideoReader.warnings` (``the video ends early: ...``), since the frames that did
+  decode are sound. A cut-off mpg is not seen: its "declared" length is itself estimated
+  from the file's size;
 - a one-frame video: accepted (``times == [0.0]``); the front end decides whether it suffices;
 - rotation metadata (phone videos) is applied, as FFmpeg does, so frames are upright.
 Audio tracks are ignored by the frame readers.
@@ -181,6 +186,29 @@ def probe_video(path: str | os.PathLike[str]) -> VideoInfo:
         cap.release()
 
 
+def _ends_early(info: VideoInfo, n: int, decoded_s: float, step: float) -> str | None:
+    """A warning when a stream's decoded frames stop well short of what its container declares.
+
+    Both must fall short by more than the slack of the mp4 check (2 frames or 2 %): the frame
+    count (exact in avi, duration x rate in mkv/webm) and the time span, so a variable-rate
+    file whose estimated count is off, or a duration off by a frame or two, is not warned
+    about.
+
+    Args:
+        info: the container's declaration.
+        n: frames decoded.
+        decoded_s: time span of the decoded frames (last frame time + one nominal period), s.
+        step: the nominal frame period (s).
+    """
+    declared = info.frame_count
+    slack = max(2, declared // 50)
+    if declared <= 0 or n + slack >= declared or decoded_s + slack * step >= info.duration_s:
+        return None
+    return (f"the video ends early: only {n} of the {declared} frames its container declares "
+            f"could be decoded ({decoded_s:.2f} of {info.duration_s:.2f} s); the file may be "
+            "truncated or damaged, and only the decoded part is used")
+
+
 class VideoReader:
     """Streaming decoder: iterate to get ``(time_s, frame)`` pairs; use as a context manager.
 
@@ -192,6 +220,10 @@ class VideoReader:
     Errors found only while decoding (no frame at all, an mp4/mov cut short of its declared
     frame count) are raised as :class:`InputError` from the iteration, after the frames that
     did decode.
+
+    Attributes:
+        warnings: after the iteration, human-readable notes on what was decoded (a stream
+            that ends well before the length its container declares); empty before.
     """
 
     def __init__(self, path: str | os.PathLike[str], max_frames: int | None = None) -> None:
@@ -202,6 +234,7 @@ class VideoReader:
         self._cap, head = _open(self.path)
         self.info = _info(self.path, self._cap)
         self._exact_count = _is_iso_bmff(head)  # the mp4/mov index counts frames exactly
+        self.warnings: list[str] = []
 
     def __enter__(self) -> VideoReader:
         return self
@@ -220,6 +253,7 @@ class VideoReader:
         t0 = 0.0
         prev = -np.inf
         limit = self.max_frames if self.max_frames is not None else -1
+        self.warnings = []
         while n != limit:
             ok, bgr = cap.read()
             if not ok:
@@ -241,6 +275,10 @@ class VideoReader:
         if n != limit and self._exact_count and n + max(2, declared // 50) < declared:
             raise InputError(self.path, f"truncated or damaged: decoded {n} of the {declared} "
                                         "frames its index declares")
+        if n != limit:
+            short = _ends_early(self.info, n, prev + step, step)
+            if short:
+                self.warnings.append(short)
 
 
 def iter_frames(path: str | os.PathLike[str],

@@ -235,6 +235,50 @@ def _one_frame_video(path) -> None:
     w.release()
 
 
+def _face_video(path, n: int, fourcc: str = "MJPG") -> None:
+    """n frames at 25 fps of the astronaut's face drifting over noise (so that every coded
+    frame takes about the same share of the file)."""
+    import skimage.data
+
+    face = cv2.resize(np.ascontiguousarray(skimage.data.astronaut()[20:240, 115:335]),
+                      (200, 200), interpolation=cv2.INTER_AREA)
+    rng = np.random.default_rng(0)
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 25.0, (360, 288))
+    for i in range(n):
+        frame = rng.integers(0, 255, (288, 360, 3), dtype=np.uint8)
+        x = 70 + i % 20
+        frame[44:244, x:x + 200] = face
+        w.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    w.release()
+
+
+def test_video_cut_short_is_warned(tmp_path):
+    from typer.testing import CliRunner
+
+    from stylespeaker.cli.main import app
+
+    full = tmp_path / "full.avi"  # avi: the header declares 75 frames (3 s)
+    _face_video(full, 75)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.avi"  # cut in the middle of the stream: 20 of 75 frames decode
+    cut.write_bytes(data[: len(data) * 27 // 100])
+    seq, report = reconstruct_to_file(cut, tmp_path / "cut.npz", report_path=tmp_path / "c.json",
+                                      device="cpu")
+    n = report["source_frames"]
+    assert 10 < n < 30 and report["detection_rate"] == 1.0
+    note = (f"the video ends early: only {n} of the 75 frames its container declares could be "
+            f"decoded ({n / 25:.2f} of 3.00 s); the file may be truncated or damaged, and only "
+            "the decoded part is used")
+    assert report["warnings"] == [note]
+    assert json.loads((tmp_path / "c.json").read_text())["warnings"] == [note]
+    r = CliRunner().invoke(app, ["reconstruct", str(cut), "-o", str(tmp_path / "cli.npz")])
+    assert r.exit_code == 0, r.output
+    assert r.stderr.splitlines() == [f"warning: {note}"]
+    # the whole file: nothing to warn about
+    _, report = reconstruct_video(full, device="cpu", fps=25.0)
+    assert report["source_frames"] == 75 and report["warnings"] == []
+
+
 def test_single_frame_video_is_refused(tmp_path):
     video = tmp_path / "one.mp4"
     _one_frame_video(video)

@@ -59,12 +59,14 @@ def test_every_real_clip_reads(real_dir: Path) -> None:
         info = probe_video(clip)
         n = 0
         prev = -1.0
-        for t, frame in iter_frames(clip):
-            assert t > prev
-            assert frame.shape == (info.height, info.width, 3) and frame.dtype == np.uint8
-            prev = t
-            n += 1
+        with VideoReader(clip) as reader:
+            for t, frame in reader:
+                assert t > prev
+                assert frame.shape == (info.height, info.width, 3) and frame.dtype == np.uint8
+                prev = t
+                n += 1
         assert n == info.frame_count, clip.name
+        assert reader.warnings == [], clip.name
         assert prev == pytest.approx(info.duration_s - 1 / info.fps, abs=0.05), clip.name
 
 
@@ -84,6 +86,10 @@ def test_variable_rate_containers(tmp_path: Path, suffix: str, codec: list[str])
     path = tmp_path / f"vfr{suffix}"
     ffmpeg("-f", "lavfi", "-i", "testsrc=size=64x48:rate=25", "-frames:v", "16",
            "-vf", VFR_EXPR, "-fps_mode", "passthrough", *codec, str(path))
+    with VideoReader(path) as r:
+        times = np.array([t for t, _ in r])
+    np.testing.assert_allclose(times, VFR_TIMES, atol=1.5e-3)
+    assert r.warnings == []  # an estimated frame count off by a few frames is no short file
     frames, times = read_video(path)
     assert frames.shape == (16, 48, 64, 3)
     np.testing.assert_allclose(times, VFR_TIMES, atol=1.5e-3)
@@ -187,6 +193,44 @@ def test_truncated_mp4(tmp_path: Path) -> None:
         for t, _ in iter_frames(cut2):
             got.append(t)
     assert 0 < len(got) < 20
+
+
+def _moving(n: int, w: int = 96, h: int = 72) -> list[np.ndarray]:
+    """n RGB frames of a bar sweeping across noise (incompressible enough that the coded
+    frames spread over the whole file)."""
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        f = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+        f[:, (i * 3) % w] = 255
+        out.append(f)
+    return out
+
+
+@pytest.mark.parametrize("suffix, codec", [
+    (".avi", ["-c:v", "mpeg4", "-q:v", "2"]),  # the header counts the frames exactly
+    (".mkv", ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", "10"]),  # count = duration x rate
+])
+def test_stream_cut_short_is_warned(tmp_path: Path, suffix: str, codec: list[str]) -> None:
+    # a 3 s file cut in the middle of its stream: the container still declares 75 frames
+    src = write_mp4v(tmp_path / "src.mp4", _moving(75))
+    full = tmp_path / f"full{suffix}"
+    ffmpeg("-i", str(src), *codec, str(full))
+    with VideoReader(full) as r:
+        assert len(list(r)) == 75 and r.info.frame_count == 75
+    assert r.warnings == []  # a whole file: nothing to say
+    data = full.read_bytes()
+    cut = tmp_path / f"cut{suffix}"
+    cut.write_bytes(data[: len(data) * 3 // 10])
+    with VideoReader(cut) as r:
+        n = len(list(r))
+    assert r.info.frame_count == 75 and 5 < n < 50
+    assert r.warnings == [
+        f"the video ends early: only {n} of the 75 frames its container declares could be "
+        f"decoded ({n / 25:.2f} of 3.00 s); the file may be truncated or damaged, and only the "
+        "decoded part is used"]
+    with VideoReader(cut, max_frames=3) as r:  # stopping early on purpose is no warning
+        assert len(list(r)) == 3 and r.warnings == []
 
 
 def test_undecodable_stream(tmp_path: Path) -> None:
