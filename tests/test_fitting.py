@@ -279,6 +279,24 @@ def test_video_cut_short_is_warned(tmp_path):
     assert report["source_frames"] == 75 and report["warnings"] == []
 
 
+def test_two_faces_side_by_side_reconstruct(tmp_path):
+    import skimage.data
+
+    # two people side by side in a wide frame, each face under 1/10 of its width
+    photo = cv2.resize(skimage.data.astronaut(), (480, 480), interpolation=cv2.INTER_AREA)
+    path = tmp_path / "pair.mp4"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (960, 480))
+    for _ in range(6):
+        w.write(cv2.cvtColor(np.hstack([photo, photo]), cv2.COLOR_RGB2BGR))
+    w.release()
+    seq, report = reconstruct_video(path, device="cpu")
+    assert report["n_faces"] == 2 and report["detection_rate"] == 1.0
+    assert report["warnings"][0].startswith("several faces seen (up to 2 in a frame)")
+    assert "the face is small in the frame" in report["warnings"][1]
+    assert (seq.landmarks[..., 0].mean(1) > 480).all()  # the more central face throughout
+    assert report["reprojection_rmse_px"]["median"] < 1.5
+
+
 def test_single_frame_video_is_refused(tmp_path):
     video = tmp_path / "one.mp4"
     _one_frame_video(video)

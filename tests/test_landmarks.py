@@ -180,15 +180,73 @@ def test_face_rotated_90_degrees(tmp_path: Path, lmk: FaceLandmarker) -> None:
 
 def test_small_faces(tmp_path: Path, lmk: FaceLandmarker) -> None:
     small = face(round(40 / _FACE_FRACTION))  # a face 40 px wide
-    # 40 px in a 320x240 frame (1/8 of the width): found
+    # 40 px in a 320x240 frame (1/8 of the width): the mesh finds it on its own
     ok = write(tmp_path / "small_ok.mp4", [canvas(320, 240, (small, 100, 60))] * 5)
     track = detect_landmarks(ok, landmarker=lmk)
-    assert track.detection_rate == 1.0
+    assert track.detection_rate == 1.0 and track.warnings == []
     assert 30 < np.ptp(track.landmarks[0, :, 0]) < 55
-    # the same face in a 640x480 frame (1/16): below the detector's reach, a clear error
-    tiny = write(tmp_path / "small_no.mp4", [canvas(640, 480, (small, 300, 200))] * 5)
-    with pytest.raises(InputError, match="no face found"):
+    # the same face in a 640x480 frame (1/16): too small for the mesh's detector, found by
+    # the full-range detector and its landmarks taken in a view around it
+    far = write(tmp_path / "small_far.mp4", [canvas(640, 480, (small, 300, 200))] * 5)
+    track = detect_landmarks(far, landmarker=lmk)
+    assert track.detection_rate == 1.0 and track.n_faces_max == 1
+    assert 30 < np.ptp(track.landmarks[0, :, 0]) < 55
+    centre = np.array([300, 200]) + small.shape[0] / 2
+    assert np.abs(track.landmarks[..., :2].mean(1) - centre).max() < 10
+    assert len(track.warnings) == 1
+    assert track.warnings[0].startswith("the face is small in the frame (about 40 px wide in "
+                                        "640x480;")
+    assert "found at 0.00 s by its full-range face detector" in track.warnings[0]
+    # 20 px: below both detectors' reach, a clear error
+    tiny = write(tmp_path / "small_no.mp4",
+                 [canvas(640, 480, (face(round(20 / _FACE_FRACTION)), 300, 200))] * 5)
+    with pytest.raises(InputError) as e:
         detect_landmarks(tiny, landmarker=lmk)
+    assert e.value.problem == "no face found (faces narrower than about 35 px are missed)"
+
+
+def test_two_small_faces_side_by_side(tmp_path: Path, lmk: FaceLandmarker) -> None:
+    # the whole photo twice side by side: each face (~87 px) is under 1/10 of the 960 px width,
+    # so the mesh's own detector sees neither (this was "no face found")
+    photo = cv2.resize(skimage.data.astronaut(), (480, 480), interpolation=cv2.INTER_AREA)
+    pair = write(tmp_path / "pair.mp4", [np.hstack([photo, photo])] * 6)
+    track = detect_landmarks(pair, landmarker=lmk)
+    assert track.detection_rate == 1.0 and track.n_faces_max == 2
+    # equally large: the more central one (the right copy: its face is nearer x = 480)
+    assert (track.landmarks[..., 0].mean(1) > 480).all()
+    assert track.warnings[0].startswith("several faces seen (up to 2 in a frame); following "
+                                        "one track: the largest face at the start (of equally "
+                                        "large ones the most central), centred at (")
+    assert "the face is small in the frame" in track.warnings[1] and len(track.warnings) == 2
+    assert lmk.view is not None  # the mesh ran on a part of the frame
+    # the landmarks in the view are those of the face itself: the photo alone (the mesh finds
+    # its face on its own; a new video starts on the whole frame) gives the same points,
+    # shifted by the 480 px
+    alone = detect_landmarks(write(tmp_path / "alone.mp4", [photo] * 6), landmarker=lmk)
+    assert lmk.view is None and alone.warnings == []
+    err = np.linalg.norm(track.landmarks[..., :2] - alone.landmarks[..., :2] - [480, 0], axis=-1)
+    assert np.median(err) < 1.0
+
+
+def test_detected_face_without_landmarks_is_named() -> None:
+    from stylespeaker.reconstruction.landmarks import _FaceSearch, _no_face, _Scan
+
+    search = _FaceSearch(None, 10)  # type: ignore[arg-type]  # no landmarker needed here
+    search.seen_max, search.unmeshed_px = 2, 31.6
+    scan = _Scan([None] * 3, [0.0, 0.1, 0.2], (640, 480), 2, [], None, search)
+    assert _no_face(scan) == ("no face landmarks found: a face detector saw 2 face(s) (up to "
+                              "32 px wide) but MediaPipe's face mesh found no landmarks on "
+                              "them (too small, blurred or turned away?)")
+
+
+def test_small_face_is_followed(tmp_path: Path, lmk: FaceLandmarker) -> None:
+    small = face(round(40 / _FACE_FRACTION))
+    xs = [40 + 6 * i for i in range(40)]  # 240 px across a 640x480 frame, 2x the view's width
+    path = write(tmp_path / "moving.mp4", [canvas(640, 480, (small, x, 200)) for x in xs])
+    track = detect_landmarks(path, landmarker=lmk)
+    assert track.detection_rate == 1.0 and track.gaps == []
+    cx = track.landmarks[..., 0].mean(1)
+    np.testing.assert_allclose(cx - cx[0], np.array(xs) - xs[0], atol=2.0)
 
 
 def test_one_frame(tmp_path: Path, lmk: FaceLandmarker) -> None:
