@@ -344,7 +344,7 @@ class FaceLandmarker:
         down to about 1/16 of the square it looks at: first the whole frame (~4 ms), then,
         if it sees none and smaller faces could be there, squares of the frame's shorter side
         overlapping by half, halved until faces of about 35 px are within reach (1920x1080:
-        3 + 18 squares, ~0.1 s). Nothing is tracked: use it when the mesh finds no face.
+        3, then 21 squares). Nothing is tracked: use it when the mesh finds no face.
 
         Args:
             frame: RGB uint8 (H, W, 3).
@@ -512,6 +512,10 @@ def _distinct(found: list[tuple[float, tuple[float, float, float, float]]]
 #: The full-range detector finds faces down to about this fraction of the square it looks at
 #: (measured: 40 px faces on a 640x480 frame, 8 of 8 places; 35 px, 3 of 8).
 _DETECT_REACH = 1 / 16
+#: Faces narrower than this (pixels) are missed even by the search of
+#: :meth:`FaceLandmarker.locate` (measured with the astronaut at 8 random places on 640x480,
+#: 1280x720 and 1920x1080 frames: 35 px found at all 24, 30 px at 23, 25 px at 18).
+_MIN_FACE_PX = 35
 
 
 def _search_windows(width: int, height: int) -> list[list[tuple[int, int, int]]]:
@@ -558,21 +562,13 @@ def _fill(lm: np.ndarray, found: np.ndarray, times: np.ndarray) -> None:
     lm[miss] = (1.0 - w) * lm[i0] + w * lm[i1]
 
 
-#: A view follows its face once the face is this fraction of its size off the view's centre.
-_FOLLOW_STEP = 0.1
-
 #: Faces within this fraction of the largest one's size count as equally large at the start
 #: of a track (identical faces side by side); the most central of them is taken.
 _SIZE_TIE = 0.1
-
-
 #: The view around a face found by the full-range detector, in units of its box's side.
 _VIEW_FACTOR = 3.0
-
-
-#: Faces narrower than this (pixels) are missed even by the full-range detector (measured on
-#: the astronaut on 320x240 to 1920x1080 frames: 35 px found on all, 30 px not on 640x480).
-_MIN_FACE_PX = 35
+#: A view follows its face once the face is this fraction of its size off the view's centre.
+_FOLLOW_STEP = 0.1
 
 
 def _start_order(centres: list[np.ndarray], sizes: list[float],
