@@ -14,7 +14,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +24,7 @@ import torch
 from stylespeaker.common.device import resolve_device
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path, check_output
+from stylespeaker.common.progress import Progress
 from stylespeaker.common.validate import check_fps
 
 from .face_model import FaceModel, load_face_model
@@ -32,14 +33,12 @@ from .landmarks import FaceLandmarker, LandmarkTrack, track_landmarks
 from .mesh_sequence import MeshSequence
 from .video import VideoReader
 
-__all__ = ["REFERENCE_SIZE", "Progress", "reconstruct_to_file", "reconstruct_video",
+__all__ = ["REFERENCE_SIZE", "reconstruct_to_file", "reconstruct_video",
            "tool_version", "write_report"]
 
 #: (width, height) the reprojection RMSE is also reported at (GRID's 360x288).
 REFERENCE_SIZE = (360, 288)
 
-#: progress(stage, done, total): stage in {"landmarks", "fit", "resample"}; total 0 = unknown.
-Progress = Callable[[str, int, int], None]
 
 SINGLE_FRAME = "a single frame: cannot estimate a neutral face (need at least 2 frames)"
 
