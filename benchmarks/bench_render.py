@@ -16,11 +16,9 @@ best run is the one least disturbed by other processes.
 
 from __future__ import annotations
 
-import argparse
 import datetime as _dt
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -32,6 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when loaded by path
+import _bench
+
 from stylespeaker.reconstruction.render import (
     frame_camera,
     prepare_texture,
@@ -39,8 +40,6 @@ from stylespeaker.reconstruction.render import (
     render_sequence,
 )
 from stylespeaker.reconstruction.video_writer import ffmpeg_exe
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 # ----------------------------------------------------------------------------------- inputs
@@ -147,6 +146,19 @@ lo, hi = V.reshape(-1, 3).min(0), V.reshape(-1, 3).max(0); c = (lo + hi) / 2
 half = max(hi[1] - lo[1], hi[0] - lo[0]) / 2 * 1.12
 """
 
+# the renderer's code above it defines frame(t) -> image and info (its version...)
+GL_TIMING = r"""
+img = frame(0)
+times = []
+for _ in range(3):  # best of 3 passes (the machine may be shared)
+    t0 = time.perf_counter()
+    for t in range(T):
+        img = frame(t)
+    times.append(time.perf_counter() - t0)
+print(json.dumps({"frames": T, "seconds": min(times), "shape": list(img.shape),
+                  "mean": float(img.mean()), **info}))
+"""
+
 OPEN3D = GL_COMMON + r"""
 import open3d as o3d
 R = o3d.visualization.rendering
@@ -165,17 +177,8 @@ def frame(t):
         r.scene.remove_geometry("m")
     r.scene.add_geometry("m", m, mat)
     return np.asarray(r.render_to_image())
-img = frame(0)
-times = []
-for _ in range(3):  # best of 3 passes (the machine may be shared)
-    t0 = time.perf_counter()
-    for t in range(T):
-        img = frame(t)
-    times.append(time.perf_counter() - t0)
-dt = min(times)
-print(json.dumps({"frames": T, "seconds": dt, "shape": list(img.shape),
-                  "mean": float(img.mean()), "version": o3d.__version__}))
-"""
+info = {"version": o3d.__version__}
+""" + GL_TIMING
 
 PYRENDER = GL_COMMON + r"""
 import os
@@ -195,18 +198,8 @@ def frame(t):
     color, _ = r.render(scene)
     scene.remove_node(node)
     return color
-img = frame(0)
-times = []
-for _ in range(3):  # best of 3 passes (the machine may be shared)
-    t0 = time.perf_counter()
-    for t in range(T):
-        img = frame(t)
-    times.append(time.perf_counter() - t0)
-dt = min(times)
-print(json.dumps({"frames": T, "seconds": dt, "shape": list(img.shape),
-                  "mean": float(img.mean()), "version": pyrender.__version__,
-                  "platform": os.environ["PYOPENGL_PLATFORM"]}))
-"""
+info = {"version": pyrender.__version__, "platform": os.environ["PYOPENGL_PLATFORM"]}
+""" + GL_TIMING
 
 
 def run_gl(python: str, script: str, mesh_npz: Path, size: int, env: dict | None = None,
@@ -229,26 +222,18 @@ def run_gl(python: str, script: str, mesh_npz: Path, size: int, env: dict | None
 
 
 def machine_info() -> dict:
-    cpu = platform.processor()
-    try:
-        for ln in Path("/proc/cpuinfo").read_text().splitlines():
-            if ln.startswith("model name"):
-                cpu = ln.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    """The machine, the software and the load as ``render.json`` records them."""
     ff = subprocess.run([ffmpeg_exe(), "-version"], capture_output=True, text=True).stdout
     return {"date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "platform": platform.platform(), "python": platform.python_version(),
-            "cpu": cpu, "cpu_count": os.cpu_count(), "torch": torch.__version__,
-            "torch_threads": torch.get_num_threads(),
+            **_bench.machine_info("platform", "python", "cpu", "cpu_count", "torch",
+                                  "torch_threads"),
             "ffmpeg": ff.splitlines()[0] if ff else "?",
-            "load_average_at_start": [round(x, 2) for x in os.getloadavg()]}
+            "load_average_at_start": [round(x, 2) for x in _bench.load_average()]}
 
 
 # ------------------------------------------------------------------------------------ main
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = _bench.parser(__doc__)
     ap.add_argument("--mesh", type=Path, help=".npz with vertices (T,V,3)|(V,3), faces (F,3)")
     ap.add_argument("--face-model", action="store_true",
                     help="use the project's default face model (and its texture)")
@@ -262,8 +247,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--gl-frames", type=int, default=60)
     ap.add_argument("--reuse-gl", type=Path,
                     help="take the GL comparison from an earlier render.json instead of running")
-    ap.add_argument("--out-md", type=Path, default=ROOT / "docs/benchmarks/render.md")
-    ap.add_argument("--out-json", type=Path, default=ROOT / "docs/benchmarks/render.json")
+    ap.add_argument("--out-md", type=Path, default=_bench.DOCS / "render.md")
+    ap.add_argument("--out-json", type=Path, default=_bench.DOCS / "render.json")
     args = ap.parse_args(argv)
 
     info = machine_info()
@@ -354,13 +339,12 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def write_reports(rep: dict, md: Path, js: Path) -> None:
-    md.parent.mkdir(parents=True, exist_ok=True)
-    js.write_text(json.dumps(rep, indent=2) + "\n")
+    _bench.write_json(js, rep)
     m, mesh = rep["machine"], rep["mesh"]
     lines = [
         "# Renderer benchmark",
         "",
-        f"Generated by `benchmarks/bench_render.py` on {m['date']}.",
+        _bench.generated_by("benchmarks/bench_render.py", m["date"]) + ".",
         "",
         f"- Machine: {m['cpu']}, {m['cpu_count']} cores, {m['platform']}, Python "
         f"{m['python']}, torch {m['torch']} ({m['torch_threads']} threads), {m['ffmpeg']}.",
@@ -407,7 +391,7 @@ def write_reports(rep: dict, md: Path, js: Path) -> None:
               "- Re-run: `.venv/bin/python benchmarks/bench_render.py` (add `--open3d-python` "
               "/ `--pyrender-python` with interpreters of throwaway venvs under /tmp: "
               "`pip install open3d-cpu==0.19.0`, `pip install pyrender==0.1.45`)."]
-    md.write_text("\n".join(lines) + "\n")
+    _bench.write_text(md, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -15,20 +15,21 @@ Shaded renders only (no photo texture), so the images contain nothing but our ow
 
 from __future__ import annotations
 
-import argparse
 import shutil
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from stylespeaker.model.checkpoint import shipped_checkpoint_dir
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when loaded by path
+import _bench
+
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 from stylespeaker.reconstruction.render import frame_camera, render_frames
 
-ROOT = Path(__file__).resolve().parents[1]
-IMAGES = ROOT / "docs" / "images"
+IMAGES = _bench.IMAGES
 
 
 def gap_mm(v: np.ndarray) -> np.ndarray:
@@ -70,7 +71,7 @@ def style_curves(data: str, checkpoint: str) -> Path:
     from stylespeaker.model.checkpoint import load_checkpoint
     from stylespeaker.model.datasets import open_dataset
 
-    torch.set_num_threads(1)
+    _bench.set_threads(1)
     ckpt = load_checkpoint(checkpoint)
     model = ckpt.build_model("cpu").eval()
     index = open_dataset(data)
@@ -106,17 +107,16 @@ def style_curves(data: str, checkpoint: str) -> Path:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = _bench.parser(__doc__, checkpoint=True)
     ap.add_argument("demo", type=Path)
     ap.add_argument("--data")
-    ap.add_argument("--checkpoint", default=str(shipped_checkpoint_dir()))
     args = ap.parse_args()
     print(demo_frames(args.demo))
     if (args.demo / "inspect.png").is_file():
         shutil.copyfile(args.demo / "inspect.png", IMAGES / "inspect.png")
         print(IMAGES / "inspect.png")
     if args.data:
-        print(style_curves(args.data, args.checkpoint))
+        print(style_curves(args.data, _bench.checkpoint_or_default(args.checkpoint)))
 
 
 if __name__ == "__main__":
