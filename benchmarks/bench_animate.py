@@ -174,8 +174,8 @@ def kv_speedup(lm, s_r: np.ndarray, seconds: float, repeats: int) -> dict[str, A
     def gen(use_cache: bool, parallel: bool = False) -> tuple[float, np.ndarray]:
         kw = {"parallel": True} if parallel else {"parallel": False, "use_cache": use_cache}
         t0 = time.perf_counter()
-        out = lm.model.generate(x, zero, speaker_style=style, num_frames=T,
-                                frame_lengths=torch.tensor([T]), alpha=0.1, **kw)
+        out = lm.network.generate(x, zero, speaker_style=style, num_frames=T,
+                                frame_lengths=torch.tensor([T]), alpha=lm.settings.alpha, **kw)
         return time.perf_counter() - t0, out.displacement[0].numpy()
 
     cached = [gen(True) for _ in range(repeats)]
@@ -186,7 +186,7 @@ def kv_speedup(lm, s_r: np.ndarray, seconds: float, repeats: int) -> dict[str, A
            "cached_median_s": c_s, "full_s": full_s, "speedup": full_s / c_s,
            "max_abs_diff": float(np.abs(cached[0][1] - full_d).max()) * scale,
            "diff_units": "mm" if scale == 1000.0 else lm.checkpoint.units}
-    if lm.model.motion_proj is None:   # feedback "none": animate decodes in one causal pass
+    if lm.network.motion_proj is None:   # feedback "none": animate decodes in one causal pass
         par = [gen(True, parallel=True) for _ in range(repeats)]
         p_s = median([p[0] for p in par])
         row.update(parallel_runs_s=[p[0] for p in par], parallel_median_s=p_s,
@@ -233,8 +233,9 @@ def markdown(r: dict[str, Any]) -> str:
         f"{r['extract_style_s']:.2f} s." if r.get("extract_style_s") is not None else
         "Style given with `--style` (no extraction timed).", "",
         "## KV-cached decoding vs full recomputation (goal ≥ 10×)", "",
-        "`model.generate(audio, zero template, speaker_style=S_r, num_frames=T, alpha=0.1, "
-        "parallel=False, use_cache=…)` in one process on the same input: frame-by-frame "
+        "`model.generate(audio, zero template, speaker_style=S_r, num_frames=T, "
+        "alpha=the checkpoint's α, parallel=False, use_cache=…)` in one process on the same "
+        "input: frame-by-frame "
         "autoregressive decoding with the KV cache vs FaceFormer's full recomputation (the "
         "decoder rerun on the whole prefix at every frame). Cached = median of "
         f"{s['repeats']} runs, full recomputation = one run. With `decoder.feedback = "
@@ -358,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         "shared_machine_note": "the machine may be shared with other work (e.g. training)",
         "checkpoint": a.checkpoint, "checkpoint_sha256": ckpt.sha256,
         "audio_encoder": ckpt.config.audio.kind, "d_model": dcfg.d_model,
-        "decoder_layers": dcfg.layers, "parameters": count_parameters(lm.model),
+        "decoder_layers": dcfg.layers, "parameters": count_parameters(lm.network),
         "style": style_desc, "repeats": a.repeats, "long_s": a.long_s, "goals": GOALS,
     }
     _bench.write_report(a.out, "animate", markdown(results), results)

@@ -10,7 +10,8 @@ raises, head yaw turns to ±30°, pitch ±10°, roll ±6°, ±1 cm translation, 
 talking-head light per clip (key light at azimuth ±60°, elevation −10…+45°, varied colour,
 ambient and intensity), astronaut texture with painted lips, capped eyes / mouth (teeth and a
 dark interior) and a photo skirt), runs
-``reconstruct_video`` on each and compares (:func:`~.synthetic_video.compare_reconstruction`):
+``reconstruct_video`` on each and compares
+(:func:`stylespeaker.reconstruction.closed_loop.compare_reconstruction`):
 
 - lip-region motion error: RMS of (reconstructed − true) lip-vertex motion (vertices − own
   template, 80 lip vertices, x/y/z, in true metres after the per-clip scale and rotation
@@ -38,11 +39,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when loaded by path
 import _bench
 
-from stylespeaker.model.corpus.synthetic_video import (
-    compare_reconstruction,
-    render_clip,
-    true_landmarks,
-)
+from stylespeaker.model.corpus.synthetic_video import render_clip, true_landmarks
+from stylespeaker.reconstruction.closed_loop import compare_reconstruction
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.fitting import fit_track
 from stylespeaker.reconstruction.landmarks import FaceLandmarker
@@ -67,12 +65,12 @@ def run_clip(seed: int, folder: Path, *, seconds: float, size: tuple[int, int],
     render_s = time.perf_counter() - t0
     seq, report = reconstruct_video(clip.video, device="cpu", landmarker=landmarker,
                                     face_model=fm)
-    m = compare_reconstruction(clip, seq.vertices, seq.template, seq.pose, seq.valid,
+    m = compare_reconstruction(clip.truth(), seq.vertices, seq.template, seq.pose, seq.valid,
                                landmarks=seq.landmarks)
     # the fit's own floor: the same fit on the exact projection of the true mesh
     exact = true_landmarks(clip)
     fit = fit_track(exact, None, np.arange(clip.num_frames) / clip.fps, fm)
-    e = compare_reconstruction(clip, fit.vertices, fit.template, fit.pose)
+    e = compare_reconstruction(clip.truth(), fit.vertices, fit.template, fit.pose)
     m["exact_landmarks"] = {k: e[k] for k in ("lip_motion_error", "lip_motion_error_centred",
                                               "lip_gap_r")}
     m["exact_landmarks"]["rotation_error_deg"] = e["rotation_error_deg"]["median"]

@@ -32,13 +32,14 @@ import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when loaded by path
 import _bench
+
+from stylespeaker.reconstruction.closed_loop import Truth
 
 
 def _clip_data(seed: int, folder: str, seconds: float) -> str:
@@ -66,16 +67,13 @@ def _clip_data(seed: int, folder: str, seconds: float) -> str:
 def _load(path: str) -> dict[str, Any]:
     with np.load(path, allow_pickle=False) as z:
         d = {k: z[k] for k in z.files}
-    d["clip"] = SimpleNamespace(pose=d["pose"], vertices=d["vertices"], template=d["template"],
-                                motion=SimpleNamespace(scale=d["scale"]),
-                                px_per_m=float(d["px_per_m"]),
-                                num_frames=int(d["vertices"].shape[0]))
+    d["clip"] = Truth(vertices=d["vertices"], template=d["template"], pose=d["pose"],
+                      scale=d["scale"], px_per_m=float(d["px_per_m"]))
     return d
 
 
 def _prepare(d: dict[str, Any], fm: Any, lips: np.ndarray) -> dict[str, Any]:
     """The fit on MediaPipe's landmarks, and the lip points in its head-aligned image frame."""
-    from stylespeaker.model.corpus.synthetic_video import project_truth
     from stylespeaker.reconstruction.fitting import fit_track
 
     fit = fit_track(d["landmarks"], d["valid"], d["times"], fm)
@@ -85,7 +83,7 @@ def _prepare(d: dict[str, Any], fm: Any, lips: np.ndarray) -> dict[str, Any]:
     R = P[:, :3, :3] / np.cbrt(np.linalg.det(P[:, :3, :3]))[:, None, None]
     L = d["landmarks"].astype(np.float64)
     u = np.einsum("tij,tvj->tvi", Mi, L[:, lips, :2] - c[:, None])
-    q = project_truth(d["clip"])
+    q = d["clip"].projected()
     ut = np.einsum("tij,tvj->tvi", Mi, q[:, lips, :2] - c[:, None])
     return {"fit": fit, "M": M, "R": R, "u": u, "ut": ut}
 
@@ -100,7 +98,7 @@ def _features(p: dict[str, Any]) -> np.ndarray:
 
 
 def _scores(d: dict[str, Any], fit: Any, landmarks: np.ndarray) -> dict[str, float]:
-    from stylespeaker.model.corpus.synthetic_video import compare_reconstruction
+    from stylespeaker.reconstruction.closed_loop import compare_reconstruction
 
     m = compare_reconstruction(d["clip"], fit.vertices, fit.template, fit.pose, d["valid"],
                                landmarks=landmarks)

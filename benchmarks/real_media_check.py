@@ -152,7 +152,7 @@ def main() -> None:
              "real_pairwise": pair(S), "centre_pairwise": pair(mu),
              "real_dominant_primitives": sorted({int(i) for i in P.argmax(1)}),
              "centre_dominant_primitives": len({int(i) for i in
-                                                lm.model.primitive_weights(
+                                                lm.network.primitive_weights(
                                                     lm.checkpoint.centres).argmax(1)})}
     result = {"date": _bench.timestamp(), "checkpoint": args.checkpoint,
               "machine": f"{_bench.machine_torch()}, 1 thread",

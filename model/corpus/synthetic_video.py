@@ -41,13 +41,12 @@ import numpy as np
 import torch
 
 from ...reconstruction.closed_loop import Truth, project
-from ...reconstruction.closed_loop import compare_reconstruction as _compare
 from ...reconstruction.face_model import FaceModel, astronaut_texture, load_face_model
 from ...reconstruction.render import Light, OrthographicCamera, random_light, render_sequence
 
 __all__ = [
     "HeadMotion", "HoleCaps", "SyntheticClip", "head_motion", "hole_caps", "paint_lips",
-    "render_clip", "render_motion", "compare_reconstruction", "project_truth",
+    "render_clip", "render_motion", "project_truth",
     "true_landmarks", "rotation_xyz", "speech_curves", "talking_light",
 ]
 
@@ -723,19 +722,3 @@ def true_landmarks(clip: SyntheticClip, noise_px: float = 0.0,
         g = np.random.default_rng(rng)
         out[..., :2] += g.normal(0.0, noise_px, out[..., :2].shape)
     return out.astype(np.float32)
-
-
-def compare_reconstruction(clip: SyntheticClip, vertices: np.ndarray, template: np.ndarray,
-                           pose: np.ndarray, valid: np.ndarray | None = None,
-                           lips: np.ndarray | None = None,
-                           gap_vertices: tuple[int, int] = (13, 14),
-                           landmarks: np.ndarray | None = None) -> dict[str, Any]:
-    """Transitional: :func:`stylespeaker.reconstruction.closed_loop.compare_reconstruction`
-    on ``clip``'s truth (kept until the benchmarks call that directly; it will be removed).
-
-    ``clip``: a :class:`SyntheticClip` or anything with its ``vertices``, ``template``,
-    ``pose``, ``motion.scale`` and ``px_per_m``.
-    """
-    truth = Truth(vertices=clip.vertices, template=clip.template, pose=clip.pose,
-                  scale=clip.motion.scale, px_per_m=clip.px_per_m)
-    return _compare(truth, vertices, template, pose, valid, lips, gap_vertices, landmarks)
