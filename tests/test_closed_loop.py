@@ -39,12 +39,12 @@ BARS = {"lip_motion_error": 0.20, "lip_gap_r": 0.95, "rotation_error_deg": 2.0}
 _CACHE: dict[str, Any] = {}
 
 
-def _run(tmp: Path) -> dict[str, Any]:
+def _run(tmp: Path, device: str) -> dict[str, Any]:
     """One 2 s clip at 360x288 with a moderate (±15°) turn, reconstructed once per session."""
     if "m" not in _CACHE:
         clip = render_clip(tmp / "clip.mp4", SEED, duration_s=2.0, size=(360, 288),
                            max_yaw_deg=15.0, max_pitch_deg=5.0, max_roll_deg=3.0)
-        seq, report = reconstruct_video(clip.video, device="cpu")
+        seq, report = reconstruct_video(clip.video, device=device)
         _CACHE["clip"], _CACHE["report"] = clip, report
         _CACHE["m"] = compare_reconstruction(clip.truth(), seq.vertices, seq.template,
                                              seq.pose, seq.valid, landmarks=seq.landmarks)
@@ -52,8 +52,8 @@ def _run(tmp: Path) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
-def result(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
-    return _run(tmp_path_factory.mktemp("closed_loop"))
+def result(tmp_path_factory: pytest.TempPathFactory, device: str) -> dict[str, Any]:
+    return _run(tmp_path_factory.mktemp("closed_loop"), device)
 
 
 def test_truth_is_deterministic(tmp_path: Path) -> None:

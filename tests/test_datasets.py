@@ -249,7 +249,7 @@ def test_synthetic_read_back(tmp_path: Path) -> None:
 
 @pytest.mark.real
 @pytest.mark.skipif(not HAS_MP, reason="mediapipe missing")
-def test_corpus_from_videos(real_dir: Path, tmp_path: Path) -> None:
+def test_corpus_from_videos(real_dir: Path, tmp_path: Path, device) -> None:
     from stylespeaker.model.corpus.from_videos import corpus_from_videos, split_rule
 
     assert [split_rule(n) for n in (1, 2, 3, 10, 25)] == [
@@ -263,7 +263,7 @@ def test_corpus_from_videos(real_dir: Path, tmp_path: Path) -> None:
     (vd / "unseen.txt").write_text("# unseen speakers\nben\n")
     with pytest.raises(InputError, match="video folder not found"):
         corpus_from_videos(tmp_path / "none", tmp_path / "x")
-    root = corpus_from_videos(vd, tmp_path / "corpus", device="cpu")
+    root = corpus_from_videos(vd, tmp_path / "corpus", device=device)
     ix = D.open_dataset(root)
     assert {s.id: s.split for s in ix} == {
         "anna_grid-bbaf2n": "train", "anna_grid-brbk7n": "test-a",

@@ -205,17 +205,17 @@ def test_interpolate_poses_slerp():
 
 # ------------------------------------------------------------------------------ bad input
 
-def test_bad_inputs_pass_through_as_input_error(tmp_path):
+def test_bad_inputs_pass_through_as_input_error(tmp_path, device):
     empty = tmp_path / "empty.mp4"
     empty.write_bytes(b"")
     text = tmp_path / "notes.mp4"
     text.write_text("not a video at all\n" * 20)
     for p in (empty, text, tmp_path / "missing.mp4"):
         with pytest.raises(InputError):
-            reconstruct_video(p, device="cpu")
+            reconstruct_video(p, device=device)
         out = tmp_path / f"{p.stem}.npz"
         with pytest.raises(InputError):
-            reconstruct_to_file(p, out, report_path=tmp_path / f"{p.stem}.json", device="cpu")
+            reconstruct_to_file(p, out, report_path=tmp_path / f"{p.stem}.json", device=device)
         assert not out.exists() and not (tmp_path / f"{p.stem}.json").exists()
     with pytest.raises(InputError, match="--fps"):
         reconstruct_video(text, fps=0.0)
@@ -252,7 +252,7 @@ def _face_video(path, n: int, fourcc: str = "MJPG") -> None:
     w.release()
 
 
-def test_video_cut_short_is_warned(tmp_path):
+def test_video_cut_short_is_warned(tmp_path, device):
     from typer.testing import CliRunner
 
     from stylespeaker.cli.main import app
@@ -263,7 +263,7 @@ def test_video_cut_short_is_warned(tmp_path):
     cut = tmp_path / "cut.avi"  # cut in the middle of the stream: 20 of 75 frames decode
     cut.write_bytes(data[: len(data) * 27 // 100])
     seq, report = reconstruct_to_file(cut, tmp_path / "cut.npz", report_path=tmp_path / "c.json",
-                                      device="cpu")
+                                      device=device)
     n = report["source_frames"]
     assert 10 < n < 30 and report["detection_rate"] == 1.0
     note = (f"the video ends early: only {n} of the 75 frames its container declares could be "
@@ -275,11 +275,11 @@ def test_video_cut_short_is_warned(tmp_path):
     assert r.exit_code == 0, r.output
     assert r.stderr.splitlines() == [f"warning: {note}"]
     # the whole file: nothing to warn about
-    _, report = reconstruct_video(full, device="cpu", fps=25.0)
+    _, report = reconstruct_video(full, device=device, fps=25.0)
     assert report["source_frames"] == 75 and report["warnings"] == []
 
 
-def test_two_faces_side_by_side_reconstruct(tmp_path):
+def test_two_faces_side_by_side_reconstruct(tmp_path, device):
     import skimage.data
 
     # two people side by side in a wide frame, each face under 1/10 of its width
@@ -289,7 +289,7 @@ def test_two_faces_side_by_side_reconstruct(tmp_path):
     for _ in range(6):
         w.write(cv2.cvtColor(np.hstack([photo, photo]), cv2.COLOR_RGB2BGR))
     w.release()
-    seq, report = reconstruct_video(path, device="cpu")
+    seq, report = reconstruct_video(path, device=device)
     assert report["n_faces"] == 2 and report["detection_rate"] == 1.0
     assert report["warnings"][0].startswith("several faces seen (up to 2 in a frame)")
     assert "the face is small in the frame" in report["warnings"][1]
@@ -297,12 +297,12 @@ def test_two_faces_side_by_side_reconstruct(tmp_path):
     assert report["reprojection_rmse_px"]["median"] < 1.5
 
 
-def test_single_frame_video_is_refused(tmp_path):
+def test_single_frame_video_is_refused(tmp_path, device):
     video = tmp_path / "one.mp4"
     _one_frame_video(video)
     out = tmp_path / "one.npz"
     with pytest.raises(InputError, match="a single frame: cannot estimate a neutral face"):
-        reconstruct_to_file(video, out, device="cpu")
+        reconstruct_to_file(video, out, device=device)
     assert not out.exists()
 
 
@@ -317,11 +317,11 @@ def test_existing_output_refused_before_work(tmp_path):
 # ------------------------------------------------------------------------------ real clips
 
 @pytest.mark.real
-def test_talk_1_reconstructs(real_dir, tmp_path):
+def test_talk_1_reconstructs(real_dir, tmp_path, device):
     clip = real_dir / "video" / "talk_1.mp4"
     calls: list[str] = []
     seq, report = reconstruct_to_file(clip, tmp_path / "t.npz", report_path=tmp_path / "t.json",
-                                      device="cpu", progress=lambda s, d, n: calls.append(s))
+                                      device=device, progress=lambda s, d, n: calls.append(s))
     assert report["source_frames"] == 135
     assert report["duration_s"] == pytest.approx(6.1, abs=0.05)
     assert seq.fps == 30.0 and seq.num_frames == report["frames"] == 183
@@ -346,13 +346,13 @@ def test_talk_1_reconstructs(real_dir, tmp_path):
 
 @pytest.mark.real
 @pytest.mark.slow
-def test_every_real_clip_reconstructs(real_dir):
+def test_every_real_clip_reconstructs(real_dir, device):
     from stylespeaker.reconstruction.landmarks import FaceLandmarker
 
     clips = sorted(p for p in (real_dir / "video").iterdir() if p.suffix in (".mpg", ".mp4"))
     with FaceLandmarker() as lmk:
         for clip in clips:
-            seq, report = reconstruct_video(clip, device="cpu", landmarker=lmk)
+            seq, report = reconstruct_video(clip, device=device, landmarker=lmk)
             assert report["detection_rate"] == 1.0, clip.name
             assert report["reprojection_rmse_px"]["median_at_360x288"] <= 1.5, clip.name
             assert seq.num_frames == int(np.floor((report["duration_s"]

@@ -107,7 +107,7 @@ def test_loader_draws_views_of_the_same_speaker(small_corpus: Path, tmp_path: Pa
     assert loader.view_for(s, _rng(0, 0, 0)) is None
 
 
-def test_training_with_views(small_corpus: Path, tmp_path: Path) -> None:
+def test_training_with_views(small_corpus: Path, tmp_path: Path, device) -> None:
     from conftest import TINY_TRAIN
 
     from stylespeaker.model.train import TrainConfig, train
@@ -115,7 +115,7 @@ def test_training_with_views(small_corpus: Path, tmp_path: Path) -> None:
     _fake_views(small_corpus, tmp_path / "v")
     cfg = TrainConfig.from_dict({**TINY_TRAIN, "reference_views": str(tmp_path / "v"),
                                  "reference_view_prob": 0.5})
-    best = train(small_corpus, tmp_path / "run", cfg, device="cpu")
+    best = train(small_corpus, tmp_path / "run", cfg, device=device)
     assert (best / "model.safetensors").is_file()
     start = json.loads((tmp_path / "run" / "train_log.jsonl").read_text().splitlines()[0])
     assert start["event"] == "start" and start["reference_views"] > 0
@@ -124,4 +124,4 @@ def test_training_with_views(small_corpus: Path, tmp_path: Path) -> None:
     with pytest.raises(InputError, match="not found"):
         train(small_corpus, tmp_path / "run2",
               TrainConfig.from_dict({**TINY_TRAIN, "reference_views": "nowhere"}),
-              device="cpu")
+              device=device)
