@@ -2,7 +2,7 @@
 
     best = train("corpus/", "runs/default", TrainConfig(epochs=50))        # → runs/default/best
     best = train("corpus/", "runs/default", "train.json", resume=True)     # continue a run
-    torchrun --nproc_per_node 2 -m stylespeaker.model.train corpus/ -o runs/ddp   # DDP (gloo)
+    torchrun --nproc_per_node 2 -m stylespeaker.cli train corpus/ -o runs/ddp   # DDP (gloo)
 
 Output folder ``out_dir``:
 
@@ -25,14 +25,14 @@ stopped (tested bitwise on CPU).
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import dataclasses
+import gc
 import hashlib
 import json
 import math
 import os
 import shutil
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -44,6 +44,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from stylespeaker.common.device import resolve_device
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path
 
@@ -229,6 +230,14 @@ class _Dist:
             for t in tensors:
                 dist.all_reduce(t, op=dist.ReduceOp.SUM)
 
+    def close(self) -> None:
+        """Destroy the process group we created. The run's DDP wrapper must be gone by now:
+        it holds the group, and a group that outlives this call keeps gloo's threads running
+        into interpreter shutdown (see :func:`_setup_distributed`)."""
+        if self.owned and dist.is_initialized():
+            gc.collect()       # refcounting frees the wrapper today; this covers a future cycle
+            dist.destroy_process_group()
+
 
 def _setup_distributed(device: torch.device) -> _Dist:
     """DDP when torchrun's env vars say WORLD_SIZE > 1 (gloo on CPU, nccl on CUDA)."""
@@ -239,19 +248,22 @@ def _setup_distributed(device: torch.device) -> _Dist:
     local = int(os.environ.get("LOCAL_RANK", "0"))
     owned = False
     if not dist.is_initialized():
+        # torch.distributed.nn stores group.WORLD in default arguments when first imported,
+        # and DDP imports it (through torch._dynamo). Imported after init_process_group it
+        # would hold the default group for good: destroy_process_group would not free it,
+        # and gloo's worker threads, still alive at interpreter shutdown, abort the process
+        # now and then ("terminate called without an active exception"). Imported before,
+        # it stores None.
+        with contextlib.suppress(ImportError):
+            import torch.distributed.nn  # noqa: F401
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
         owned = True
     return _Dist(rank=rank, world=world, local_rank=local, owned=owned)
 
 
-def _pick_device(device: str) -> torch.device:
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
-        raise InputError("--device", f"unknown device {device!r} (auto, cpu or cuda)")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device", "CUDA is not available on this machine")
-    return torch.device(device)
+def is_main_process() -> bool:
+    """False in the processes of rank > 0 of a torchrun launch (they should print nothing)."""
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 # ─────────────────────────────────── data ───────────────────────────────────
@@ -495,54 +507,22 @@ def _lve_sum(pred: Tensor, target: Tensor, mask: Tensor, lip: Tensor | None) -> 
     return float((d.amax(-1) * mask.to(d.dtype)).sum())
 
 
-# ─────────────────────────────────── the loop ───────────────────────────────────
+# ─────────────────────────────────── run state ───────────────────────────────────
 
 
-def train(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
-          config: TrainConfig | str | os.PathLike[str] | None = None, resume: bool = False,
-          device: str = "auto", progress: Callable[[TrainProgress], None] | None = None,
-          log: Callable[[dict[str, Any]], None] | None = None, *, dataset: str = "auto",
-          force: bool = False) -> Path:
-    """Train StyleSpeaker on a corpus; returns ``out_dir/best`` (a checkpoint directory).
+_LOSS_KEYS = ("total", "rec", "trend", "style", "style_pred", "style_centre", "lcon",
+              "lcon_contrast", "lcon_l1")
+"""The loss terms summed over an epoch (``train_<key>`` means in the epoch record)."""
 
-    Args:
-        data_dir: a corpus folder (``open_dataset``; ``dataset`` gives the kind).
-        out_dir: the run folder (see the module docstring). It must not exist unless
-            ``resume`` (continue the run saved there) or ``force`` (start over: removed).
-        config: a :class:`TrainConfig`, a JSON file, or None (defaults). With ``resume`` the
-            saved run's config is used; a given config may differ only in ``epochs``,
-            ``save_every_steps``, ``log_every_steps`` and ``num_threads``.
-        device: ``auto`` (CUDA if available), ``cpu`` or ``cuda``.
-        progress: called after every optimiser step with a :class:`TrainProgress` (rank 0).
-        log: called with every record written to ``train_log.jsonl`` (rank 0).
-    Under torchrun (WORLD_SIZE > 1) every process runs this function: the training split is
-    sharded with a DistributedSampler, gradients and style-centre updates are averaged, and
-    only rank 0 writes.
-    Raises:
-        InputError: bad data, config, output folder or resume state (one line).
+
+def _resolve_config(config: TrainConfig | str | os.PathLike[str] | None, out: Path,
+                    resume: bool, force: bool, dd: _Dist
+                    ) -> tuple[TrainConfig, dict[str, Tensor] | None, dict[str, Any]]:
+    """The run's config, and with ``resume`` the saved state (tensors, info).
+
+    A resumed run keeps its saved config; a given one may only change :data:`RESUME_FREE`.
+    A fresh run into a non-empty ``out`` needs ``force`` (then rank 0 empties it).
     """
-    dev = _pick_device(device)
-    dd = _setup_distributed(dev)
-    if dev.type == "cuda" and dd.world > 1:
-        dev = torch.device("cuda", dd.local_rank)
-    prev_det = torch.are_deterministic_algorithms_enabled()
-    prev_threads = torch.get_num_threads()
-    try:
-        torch.use_deterministic_algorithms(True, warn_only=True)
-        return _train(Path(data_dir), Path(out_dir), config, resume, dev, dd, progress, log,
-                      dataset, force)
-    finally:
-        torch.use_deterministic_algorithms(prev_det)
-        torch.set_num_threads(prev_threads)
-        if dd.owned and dist.is_initialized():
-            dist.destroy_process_group()
-
-
-def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[str] | None,
-           resume: bool, dev: torch.device, dd: _Dist,
-           progress: Callable[[TrainProgress], None] | None,
-           log: Callable[[dict[str, Any]], None] | None, dataset: str, force: bool) -> Path:
-    t_start = time.perf_counter()
     if config is None:
         cfg = TrainConfig()
     elif isinstance(config, TrainConfig):
@@ -550,8 +530,6 @@ def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[st
         cfg.validate()
     else:
         cfg = TrainConfig.from_file(config)
-    state: dict[str, Tensor] | None = None
-    info: dict[str, Any] = {}
     if resume:
         tensors, info = load_train_state(out)
         saved = TrainConfig.from_dict(info["config"], source=str(out / "train_state.json"))
@@ -563,291 +541,448 @@ def _train(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[st
                                           "resumed (only epochs and logging may change)")
             for k in RESUME_FREE:
                 setattr(saved, k, getattr(cfg, k))
-        cfg, state = saved, tensors
-    elif out.exists() and any(out.iterdir()):
-        if not force:
-            raise InputError(out, "output exists (use --resume to continue it or --force to "
-                                  "start over)")
-        if dd.main:
-            shutil.rmtree(out)
-        dd.barrier()
-    if cfg.num_threads is not None:
-        torch.set_num_threads(cfg.num_threads)
+        return saved, tensors, info
+    exists = out.exists() and any(out.iterdir())
+    if exists and not force:
+        raise InputError(out, "output exists (use --resume to continue it or --force to "
+                              "start over)")
+    # Every rank looks before rank 0 empties the folder, or a late rank would find it gone,
+    # skip the barrier and meet rank 0 in another collective (a hang).
+    dd.barrier()
+    if exists and dd.main:
+        shutil.rmtree(out)
+    dd.barrier()
+    return cfg, None, {}
 
-    index = open_dataset(data_dir, dataset)
-    train_seqs = index.split("train")
-    val_seqs = index.split("val")
-    if not train_seqs:
-        raise InputError(data_dir, "no training sequences (split 'train' is empty)")
-    speakers = list(index.train_subjects)
-    missing = sorted({s.subject for s in train_seqs} - set(speakers))
-    if missing:
-        raise InputError(data_dir, f"training subject {missing[0]!r} is not in the one-hot "
-                                   "speaker order")
-    fingerprint = _data_fingerprint(train_seqs)
-    if resume and info.get("data") != fingerprint:
-        raise InputError(data_dir, "these are not the training data of the run being resumed")
 
-    # model config from the data
-    mcfg = ModelConfig.from_dict(cfg.model.to_dict())
-    mcfg.mesh.num_vertices = index.num_vertices
-    mcfg.mesh.fps = float(index.fps)
-    if mcfg.style.source == "onehot":          # the baseline's embedding table: K speakers
-        mcfg.style.num_speakers = len(speakers)
-    if resume:
-        mcfg.mesh.motion_scale = float(info["motion_scale"])
-    elif cfg.motion_scale is not None:
-        mcfg.mesh.motion_scale = float(cfg.motion_scale)
-    else:
-        mcfg.mesh.motion_scale = motion_rms(index, train_seqs)
-    mcfg.validate(str(data_dir))
-    face_model_id = _face_model_id(index)
-    units = index.units
-    unit_factor = 1000.0 if units == "m" else 1.0
-    lips, lip_region = _lip_indices(index)
+@dataclass
+class _RunData:
+    """What the corpus fixes for a run: splits, speaker order, face model, units, lips."""
 
-    torch.manual_seed(cfg.seed)
-    model = StyleSpeaker(mcfg)
-    criterion = StyleSpeakerCriterion(cfg.loss, model.audio_encoder.output_dim,
-                                      mcfg.decoder.d_model, len(speakers), mcfg.style.d_s,
-                                      seed=cfg.seed)
-    module = _TrainModule(model, criterion).to(dev)
-    opt = torch.optim.Adam(module.parameters(), lr=cfg.lr)
+    root: Path                       # the data folder as given (logged)
+    index: DatasetIndex
+    train: list[SequenceInfo]
+    val: list[SequenceInfo]
+    speakers: list[str]              # one-hot order of the training speakers
+    fingerprint: str                 # of the training split (a resume must match it)
+    face_model_id: str
+    units: str
+    unit_factor: float               # data units → mm (the val_lve_* metrics)
+    lips: np.ndarray | None          # vertex indices of the LVE region (None = all)
+    lip_region: str
 
-    start_epoch, skip_batches, global_step = 0, 0, 0
-    best_value, best_epoch = math.inf, 0
-    acc: dict[str, float] = {}
-    elapsed_before = 0.0
-    if state is not None:
-        module.load_state_dict({k[len("module."):]: v for k, v in state.items()
-                                if k.startswith("module.")}, strict=True)
-        module.to(dev)
-        load_optimizer_tensors(opt, state)
-        if "rng.torch" in state:
-            torch.set_rng_state(state["rng.torch"].to(torch.uint8))
-        start_epoch = int(info["epoch"])
-        skip_batches = int(info["batch_in_epoch"])
-        global_step = int(info["global_step"])
-        best_value = float(info["best_value"]) if info.get("best_value") is not None \
-            else math.inf
-        best_epoch = int(info.get("best_epoch", 0))
-        acc = {k: float(v) for k, v in info.get("epoch_sums", {}).items()}
-        elapsed_before = float(info.get("elapsed_s", 0.0))
-        if skip_batches and int(info.get("world_size", 1)) != dd.world:
-            raise InputError(out, f"the run was saved mid-epoch with {info.get('world_size')} "
-                                  f"processes; resume it with the same number")
-    net: nn.Module = module
-    if dd.world > 1:
-        net = nn.parallel.DistributedDataParallel(
-            module, device_ids=[dev.index] if dev.type == "cuda" else None,
-            broadcast_buffers=False, find_unused_parameters=cfg.loss.detach_target_style)
+    @classmethod
+    def open(cls, data_dir: Path, dataset: str, resumed: dict[str, Any] | None) -> _RunData:
+        """Open and check the corpus (``resumed``: the info of the state being resumed)."""
+        index = open_dataset(data_dir, dataset)
+        train_seqs = index.split("train")
+        val_seqs = index.split("val")
+        if not train_seqs:
+            raise InputError(data_dir, "no training sequences (split 'train' is empty)")
+        speakers = list(index.train_subjects)
+        missing = sorted({s.subject for s in train_seqs} - set(speakers))
+        if missing:
+            raise InputError(data_dir, f"training subject {missing[0]!r} is not in the one-hot "
+                                       "speaker order")
+        fingerprint = _data_fingerprint(train_seqs)
+        if resumed is not None and resumed.get("data") != fingerprint:
+            raise InputError(data_dir, "these are not the training data of the run being "
+                                       "resumed")
+        lips, lip_region = _lip_indices(index)
+        return cls(root=data_dir, index=index, train=train_seqs, val=val_seqs,
+                   speakers=speakers, fingerprint=fingerprint,
+                   face_model_id=_face_model_id(index), units=index.units,
+                   unit_factor=1000.0 if index.units == "m" else 1.0, lips=lips,
+                   lip_region=lip_region)
 
-    loader = _Loader(index, float(index.fps), index.sample_rate)
-    if cfg.reference_views:
+    def model_config(self, cfg: TrainConfig, resumed: dict[str, Any] | None) -> ModelConfig:
+        """``cfg.model`` completed from the data: vertex count, fps, speaker count (one-hot
+        baseline) and motion scale (the saved one on resume, else ``cfg.motion_scale`` or
+        the RMS of the training motion)."""
+        mcfg = ModelConfig.from_dict(cfg.model.to_dict())
+        mcfg.mesh.num_vertices = self.index.num_vertices
+        mcfg.mesh.fps = float(self.index.fps)
+        if mcfg.style.source == "onehot":          # the baseline's embedding table: K speakers
+            mcfg.style.num_speakers = len(self.speakers)
+        if resumed is not None:
+            mcfg.mesh.motion_scale = float(resumed["motion_scale"])
+        elif cfg.motion_scale is not None:
+            mcfg.mesh.motion_scale = float(cfg.motion_scale)
+        else:
+            mcfg.mesh.motion_scale = motion_rms(self.index, self.train)
+        mcfg.validate(str(self.root))
+        return mcfg
+
+
+@dataclass
+class _LoopState:
+    """The loop's position and the best epoch: what the resume state stores besides tensors.
+
+    ``epoch`` (0-based) and ``batch`` are where the run starts: (0, 0), or the position of a
+    resumed state (``batch`` > 0: resumed mid-epoch).
+    """
+
+    epoch: int = 0
+    batch: int = 0
+    global_step: int = 0             # optimiser steps since the start of the run
+    best_value: float = math.inf
+    best_epoch: int = 0              # 1-based; 0 = none yet
+    sums: dict[str, float] = field(default_factory=dict)   # loss × items of this epoch, "n"
+    elapsed_before: float = 0.0      # wall seconds of the processes before a resume
+
+    @classmethod
+    def from_info(cls, info: dict[str, Any]) -> _LoopState:
+        best = info.get("best_value")
+        return cls(epoch=int(info["epoch"]), batch=int(info["batch_in_epoch"]),
+                   global_step=int(info["global_step"]),
+                   best_value=float(best) if best is not None else math.inf,
+                   best_epoch=int(info.get("best_epoch", 0)),
+                   sums={k: float(v) for k, v in info.get("epoch_sums", {}).items()},
+                   elapsed_before=float(info.get("elapsed_s", 0.0)))
+
+
+@dataclass
+class _Throughput:
+    """Timing of this process (progress, ETA and the logged speed; never the weights)."""
+
+    t_start: float                   # perf_counter() at the start of train()
+    steps: int = 0                   # optimiser steps run by this process
+    seqs: int = 0                    # training sequences of those steps, all processes
+    train_s: float = 0.0             # seconds inside training steps
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t_start
+
+    def sequences_per_s(self) -> float:
+        return self.seqs / max(self.train_s, 1e-9)
+
+
+# ─────────────────────────────────── the loop ───────────────────────────────────
+
+
+class Trainer:
+    """One process's part of a training run (:func:`train` builds and runs it).
+
+    Built from a checked config: opens the data, builds the model, the criterion (W_l, μ)
+    and Adam from the seed; :meth:`resume` loads a saved state; :meth:`fit` runs the epochs.
+    Under DDP every rank has one; only rank 0 validates and writes.
+    """
+
+    def __init__(self, data_dir: Path, out: Path, cfg: TrainConfig, dev: torch.device,
+                 dd: _Dist, *, dataset: str, resumed: dict[str, Any] | None,
+                 progress: Callable[[TrainProgress], None] | None,
+                 log: Callable[[dict[str, Any]], None] | None, timing: _Throughput) -> None:
+        self.out, self.cfg, self.dev, self.dd = out, cfg, dev, dd
+        self.progress, self.log, self.timing = progress, log, timing
+        self.resumed = resumed is not None
+        self.data = _RunData.open(data_dir, dataset, resumed)
+        self.mcfg = self.data.model_config(cfg, resumed)
+
+        torch.manual_seed(cfg.seed)
+        self.model = StyleSpeaker(self.mcfg)
+        self.criterion = StyleSpeakerCriterion(
+            cfg.loss, self.model.audio_encoder.output_dim, self.mcfg.decoder.d_model,
+            len(self.data.speakers), self.mcfg.style.d_s, seed=cfg.seed)
+        self.module = _TrainModule(self.model, self.criterion).to(dev)
+        self.opt = torch.optim.Adam(self.module.parameters(), lr=cfg.lr)
+        self.net: nn.Module = self.module          # the DDP wrapper once fit() starts
+        self.loop = _LoopState()
+
+        self.loader = _Loader(self.data.index, float(self.data.index.fps),
+                              self.data.index.sample_rate)
+        if cfg.reference_views:
+            self._use_views(data_dir, Path(cfg.reference_views))
+        self.sampler = torch.utils.data.DistributedSampler(
+            range(len(self.data.train)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
+            seed=cfg.seed, drop_last=False)
+        self.steps_per_epoch = math.ceil(len(self.sampler) / cfg.batch_size)
+        self.total_steps = cfg.epochs * self.steps_per_epoch
+        self.max_ref = cfg.max_reference_frames or cfg.max_frames
+
+    def _use_views(self, data_dir: Path, vdir: Path) -> None:
         from .corpus.views import load_view_index
 
-        vdir = Path(cfg.reference_views)
-        loader.set_views(load_view_index(vdir if vdir.is_absolute() else data_dir / vdir),
-                         cfg.reference_view_prob)
-        if not loader.views:
+        self.loader.set_views(load_view_index(vdir if vdir.is_absolute() else data_dir / vdir),
+                              self.cfg.reference_view_prob)
+        if not self.loader.views:
             raise InputError(vdir, "no view of a training sequence")
-    sampler = torch.utils.data.DistributedSampler(
-        range(len(train_seqs)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
-        seed=cfg.seed, drop_last=False)
-    per_rank = len(sampler)
-    steps_per_epoch = math.ceil(per_rank / cfg.batch_size)
-    total_steps = cfg.epochs * steps_per_epoch
-    max_ref = cfg.max_reference_frames or cfg.max_frames
 
-    logf = out / LOG
+    def resume(self, state: dict[str, Tensor], info: dict[str, Any]) -> None:
+        """Continue a saved run: weights, W_l and μ, Adam's moments, the torch RNG and the
+        loop position (``load_train_state``'s tensors and info)."""
+        self.module.load_state_dict({k[len("module."):]: v for k, v in state.items()
+                                     if k.startswith("module.")}, strict=True)
+        self.module.to(self.dev)
+        load_optimizer_tensors(self.opt, state)
+        if "rng.torch" in state:
+            torch.set_rng_state(state["rng.torch"].to(torch.uint8))
+        self.loop = _LoopState.from_info(info)
+        if self.loop.batch and int(info.get("world_size", 1)) != self.dd.world:
+            raise InputError(self.out, f"the run was saved mid-epoch with "
+                                       f"{info.get('world_size')} processes; resume it with "
+                                       "the same number")
 
-    def record(rec: dict[str, Any]) -> None:
-        if not dd.main:
+    # ── logging and saving ──
+
+    def record(self, rec: dict[str, Any]) -> None:
+        """Append a record to ``train_log.jsonl`` (and pass it to ``log``); rank 0 only."""
+        if not self.dd.main:
             return
         rec = {"time": round(time.time(), 3), **rec}
-        with open(logf, "a", encoding="utf-8") as f:
+        with open(self.out / LOG, "a", encoding="utf-8") as f:
             f.write(json.dumps(rec, allow_nan=True) + "\n")
-        if log is not None:
-            log(rec)
+        if self.log is not None:
+            self.log(rec)
 
-    def save_state(epoch: int, batch_in_epoch: int) -> None:
-        if not dd.main:
+    def save_state(self, epoch: int, batch_in_epoch: int) -> None:
+        """Write the resume state at (0-based ``epoch``, batches done in it); rank 0 only."""
+        if not self.dd.main:
             return
-        tensors = {f"module.{k}": v for k, v in module.state_dict().items()}
-        tensors.update(optimizer_tensors(opt))
+        cfg, loop = self.cfg, self.loop
+        tensors = {f"module.{k}": v for k, v in self.module.state_dict().items()}
+        tensors.update(optimizer_tensors(self.opt))
         tensors["rng.torch"] = torch.get_rng_state()
-        save_train_state(out, tensors, {
-            "epoch": epoch, "batch_in_epoch": batch_in_epoch, "global_step": global_step,
-            "lr": opt.param_groups[0]["lr"], "lr_schedule": {
-                "base": cfg.lr, "decay_epoch": cfg.lr_decay_epoch,
-                "factor": cfg.lr_decay_factor, "epoch": epoch},
+        save_train_state(self.out, tensors, {
+            "epoch": epoch, "batch_in_epoch": batch_in_epoch,
+            "global_step": loop.global_step, "lr": self.opt.param_groups[0]["lr"],
+            "lr_schedule": {"base": cfg.lr, "decay_epoch": cfg.lr_decay_epoch,
+                            "factor": cfg.lr_decay_factor, "epoch": epoch},
             "best_metric": cfg.best_metric,
-            "best_value": None if math.isinf(best_value) else best_value,
-            "best_epoch": best_epoch, "epoch_sums": acc, "motion_scale": mcfg.mesh.motion_scale,
-            "config": cfg.to_dict(), "data": fingerprint, "world_size": dd.world,
-            "elapsed_s": elapsed_before + time.perf_counter() - t_start})
+            "best_value": None if math.isinf(loop.best_value) else loop.best_value,
+            "best_epoch": loop.best_epoch, "epoch_sums": loop.sums,
+            "motion_scale": self.mcfg.mesh.motion_scale, "config": cfg.to_dict(),
+            "data": self.data.fingerprint, "world_size": self.dd.world,
+            "elapsed_s": loop.elapsed_before + self.timing.elapsed()})
 
-    if dd.main:
-        out.mkdir(parents=True, exist_ok=True)
-        with atomic_path(out / CONFIG_COPY, force=True) as tmp:
-            tmp.write_text(json.dumps(cfg.to_dict(), indent=1) + "\n", encoding="utf-8")
-    dd.barrier()
-    common = {"epochs": cfg.epochs, "steps_per_epoch": steps_per_epoch,
-              "world_size": dd.world, "batch_size": cfg.batch_size}
-    if resume:
-        record({"event": "resume", "epoch": start_epoch + 1, "batch_in_epoch": skip_batches,
-                "global_step": global_step, **common})
-    else:
-        record({"event": "start", "data": str(data_dir), "train_sequences": len(train_seqs),
-                "reference_views": len(loader.views),
-                "val_sequences": len(val_seqs), "speakers": speakers,
-                "motion_scale": mcfg.mesh.motion_scale, "units": units,
-                "lve_region": lip_region, "parameters": sum(p.numel() for p in
-                                                            model.parameters()),
-                "device": str(dev), "threads": torch.get_num_threads(), **common})
+    def _save_checkpoints(self, epoch: int, metrics: dict[str, Any], is_best: bool) -> None:
+        """``last/`` (and ``best/`` when ``is_best``) at the end of 0-based ``epoch``."""
+        cfg, data = self.cfg, self.data
+        summary = {"epoch": epoch + 1, "epochs": cfg.epochs,
+                   "global_step": self.loop.global_step, "data": data.index.root.name,
+                   "seed": cfg.seed, "world_size": self.dd.world, "config": cfg.to_dict()}
+        kwargs = {"face_model_id": data.face_model_id, "units": data.units,
+                  "speakers": data.speakers, "centres": self.criterion.centres,
+                  "metrics": metrics, "training": summary}
+        save_checkpoint(self.out / "last", self.model, **kwargs)
+        if is_best:
+            save_checkpoint(self.out / "best", self.model, **kwargs)
 
-    run_steps, run_seqs = 0, 0
-    train_time = 0.0
-    result = out / "best"
-    keys = ("total", "rec", "trend", "style", "style_pred", "style_centre", "lcon",
-            "lcon_contrast", "lcon_l1")
-    reduce = (lambda s, c: dd.all_sum(s, c)) if dd.world > 1 else None
-    for epoch in range(start_epoch, cfg.epochs):
-        lr = _lr_at(cfg, epoch)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        sampler.set_epoch(epoch)
-        order = list(sampler)
-        batches = [order[i: i + cfg.batch_size] for i in range(0, len(order), cfg.batch_size)]
-        if epoch != start_epoch or not skip_batches:
-            acc = {}
-        first = skip_batches if epoch == start_epoch else 0
+    def _log_start(self) -> None:
+        """The run's ``start`` record, or ``resume`` for a resumed one."""
+        common = {"epochs": self.cfg.epochs, "steps_per_epoch": self.steps_per_epoch,
+                  "world_size": self.dd.world, "batch_size": self.cfg.batch_size}
+        loop, data = self.loop, self.data
+        if self.resumed:
+            self.record({"event": "resume", "epoch": loop.epoch + 1,
+                         "batch_in_epoch": loop.batch, "global_step": loop.global_step,
+                         **common})
+            return
+        self.record({"event": "start", "data": str(data.root),
+                     "train_sequences": len(data.train),
+                     "reference_views": len(self.loader.views),
+                     "val_sequences": len(data.val), "speakers": data.speakers,
+                     "motion_scale": self.mcfg.mesh.motion_scale, "units": data.units,
+                     "lve_region": data.lip_region,
+                     "parameters": sum(p.numel() for p in self.model.parameters()),
+                     "device": str(self.dev), "threads": torch.get_num_threads(), **common})
+
+    # ── training ──
+
+    def fit(self) -> Path:
+        """Run the remaining epochs; returns ``out/best``."""
+        cfg, dd = self.cfg, self.dd
+        if dd.world > 1:
+            self.net = nn.parallel.DistributedDataParallel(
+                self.module, device_ids=[self.dev.index] if self.dev.type == "cuda" else None,
+                broadcast_buffers=False, find_unused_parameters=cfg.loss.detach_target_style)
+        if dd.main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            with atomic_path(self.out / CONFIG_COPY, force=True) as tmp:
+                tmp.write_text(json.dumps(cfg.to_dict(), indent=1) + "\n", encoding="utf-8")
+        dd.barrier()
+        self._log_start()
+        start_epoch, skip = self.loop.epoch, self.loop.batch
+        for epoch in range(start_epoch, cfg.epochs):
+            lr = _lr_at(cfg, epoch)
+            for g in self.opt.param_groups:
+                g["lr"] = lr
+            resuming = epoch == start_epoch and skip > 0
+            if not resuming:
+                self.loop.sums = {}
+            self.train_epoch(epoch, lr, first=skip if epoch == start_epoch else 0)
+            metrics, is_best = self.evaluate_epoch(epoch, lr)
+            if dd.main:
+                self._save_checkpoints(epoch, metrics, is_best)
+                self.loop.sums = {}
+                self.save_state(epoch + 1, 0)
+                self.record({"event": "epoch", **{k: (round(v, 6) if isinstance(v, float)
+                                                      else v) for k, v in metrics.items()}})
+            dd.barrier()
+            # a run without validation data keeps `best` = the lowest training L_rec
+        if dd.main:
+            t = self.timing
+            self.record({"event": "end", "global_step": self.loop.global_step,
+                         "best_epoch": self.loop.best_epoch, "best_value": self.loop.best_value,
+                         "wall_s": round(t.elapsed(), 3), "train_s": round(t.train_s, 3),
+                         "train_sequences_per_s": t.sequences_per_s()})
+        dd.barrier()
+        return self.out / "best"
+
+    def train_epoch(self, epoch: int, lr: float, first: int = 0) -> None:
+        """The optimiser steps of 0-based ``epoch`` from batch ``first`` on (this rank's
+        shard of the sampler's order, in batches of ``batch_size``)."""
+        self.sampler.set_epoch(epoch)
+        order = list(self.sampler)
+        bs = self.cfg.batch_size
+        batches = [order[i: i + bs] for i in range(0, len(order), bs)]
         for bi in range(first, len(batches)):
-            t0 = time.perf_counter()
-            module.train()
-            items = []
-            for j in batches[bi]:
-                s = train_seqs[j]
-                rng = _rng(cfg.seed, epoch, j)
-                view = loader.view_for(s, rng)
-                ref = view if view is not None else loader.reference_for(s, rng)
-                items.append(loader.item(s, ref, cfg.max_frames, max_ref, rng,
-                                         view=view is not None))
-            b = _collate(items, dev)
-            torch.manual_seed(_torch_seed(cfg.seed, epoch, bi, dd.rank, 7))   # dropout
-            total, terms, s_r = net(b)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if cfg.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
-            opt.step()
-            criterion.update_centres(s_r, b["speaker"], reduce=reduce)
-            global_step += 1
-            run_steps += 1
-            nb = len(batches[bi])
-            run_seqs += nb * dd.world
-            vals = {"total": float(total.detach()), **{k: float(v) for k, v in terms.items()}}
-            if not all(math.isfinite(v) for v in vals.values()):
-                raise InputError(out, f"training diverged at epoch {epoch + 1} step {bi + 1} "
-                                      f"(non-finite loss {vals})")
-            for k in keys:
-                acc[k] = acc.get(k, 0.0) + vals[k] * nb
-            acc["n"] = acc.get("n", 0.0) + nb
-            train_time += time.perf_counter() - t0
-            elapsed = time.perf_counter() - t_start
-            done_total = global_step
-            rate = elapsed / max(run_steps, 1)
-            eta = rate * (total_steps - done_total)
-            if global_step % cfg.log_every_steps == 0:
-                record({"event": "step", "epoch": epoch + 1, "step": bi + 1,
-                        "global_step": global_step, "lr": lr,
-                        **{k: round(v, 6) for k, v in vals.items()}})
-            if progress is not None and dd.main:
-                progress(TrainProgress(epoch=epoch + 1, epochs=cfg.epochs, step=bi + 1,
-                                       steps_per_epoch=len(batches), global_step=global_step,
-                                       total_steps=total_steps, loss=vals["total"], lr=lr,
-                                       elapsed_s=elapsed, eta_s=eta,
-                                       sequences_per_s=run_seqs / max(train_time, 1e-9)))
-            if cfg.save_every_steps and global_step % cfg.save_every_steps == 0 \
+            self.train_step(epoch, bi, batches[bi], lr)
+            if self.cfg.save_every_steps and \
+                    self.loop.global_step % self.cfg.save_every_steps == 0 \
                     and bi + 1 < len(batches):
-                save_state(epoch, bi + 1)
-        # epoch end: reduce the training sums, validate, save
-        sums = torch.tensor([acc.get(k, 0.0) for k in (*keys, "n")], dtype=torch.float64)
+                self.save_state(epoch, bi + 1)
+
+    def _batch(self, epoch: int, batch: Sequence[int]) -> dict[str, Tensor]:
+        """The collated items of ``batch`` (indices into the train split): crops, references
+        and views drawn from a generator keyed on (seed, epoch, item)."""
+        items = []
+        for j in batch:
+            s = self.data.train[j]
+            rng = _rng(self.cfg.seed, epoch, j)
+            view = self.loader.view_for(s, rng)
+            ref = view if view is not None else self.loader.reference_for(s, rng)
+            items.append(self.loader.item(s, ref, self.cfg.max_frames, self.max_ref, rng,
+                                          view=view is not None))
+        return _collate(items, self.dev)
+
+    def train_step(self, epoch: int, bi: int, batch: Sequence[int], lr: float) -> None:
+        """One optimiser step on batch ``bi`` of ``epoch``; then the centre update, the
+        epoch sums, the log record and the progress callback."""
+        cfg, dd, loop, timing = self.cfg, self.dd, self.loop, self.timing
+        t0 = time.perf_counter()
+        self.module.train()
+        b = self._batch(epoch, batch)
+        torch.manual_seed(_torch_seed(cfg.seed, epoch, bi, dd.rank, 7))   # dropout
+        total, terms, s_r = self.net(b)
+        self.opt.zero_grad(set_to_none=True)
+        total.backward()
+        if cfg.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(self.module.parameters(), cfg.grad_clip)
+        self.opt.step()
+        self.criterion.update_centres(s_r, b["speaker"],
+                                      reduce=dd.all_sum if dd.world > 1 else None)
+        loop.global_step += 1
+        timing.steps += 1
+        nb = len(batch)
+        timing.seqs += nb * dd.world
+        vals = {"total": float(total.detach()), **{k: float(v) for k, v in terms.items()}}
+        if not all(math.isfinite(v) for v in vals.values()):
+            raise InputError(self.out, f"training diverged at epoch {epoch + 1} step {bi + 1} "
+                                       f"(non-finite loss {vals})")
+        for k in _LOSS_KEYS:
+            loop.sums[k] = loop.sums.get(k, 0.0) + vals[k] * nb
+        loop.sums["n"] = loop.sums.get("n", 0.0) + nb
+        timing.train_s += time.perf_counter() - t0
+        if loop.global_step % cfg.log_every_steps == 0:
+            self.record({"event": "step", "epoch": epoch + 1, "step": bi + 1,
+                         "global_step": loop.global_step, "lr": lr,
+                         **{k: round(v, 6) for k, v in vals.items()}})
+        if self.progress is not None and dd.main:
+            elapsed = timing.elapsed()
+            eta = elapsed / max(timing.steps, 1) * (self.total_steps - loop.global_step)
+            self.progress(TrainProgress(
+                epoch=epoch + 1, epochs=cfg.epochs, step=bi + 1,
+                steps_per_epoch=self.steps_per_epoch, global_step=loop.global_step,
+                total_steps=self.total_steps, loss=vals["total"], lr=lr, elapsed_s=elapsed,
+                eta_s=eta, sequences_per_s=timing.sequences_per_s()))
+
+    def evaluate_epoch(self, epoch: int, lr: float) -> tuple[dict[str, Any], bool]:
+        """End of 0-based ``epoch``: the training means over all processes, the validation
+        metrics (rank 0, every ``val_every`` epochs and the last), and the best so far.
+
+        Returns:
+            (the epoch's metrics — complete on rank 0 —, whether this epoch is the new best).
+        """
+        cfg, dd, loop, data = self.cfg, self.dd, self.loop, self.data
+        sums = torch.tensor([loop.sums.get(k, 0.0) for k in (*_LOSS_KEYS, "n")],
+                            dtype=torch.float64)
         dd.all_sum(sums)
         n = max(float(sums[-1]), 1.0)
-        train_means = {f"train_{k}": float(v) / n for k, v in zip(keys, sums[:-1], strict=True)}
-        metrics: dict[str, Any] = {"epoch": epoch + 1, "global_step": global_step, "lr": lr,
-                                   **train_means}
+        train_means = {f"train_{k}": float(v) / n
+                       for k, v in zip(_LOSS_KEYS, sums[:-1], strict=True)}
+        metrics: dict[str, Any] = {"epoch": epoch + 1, "global_step": loop.global_step,
+                                   "lr": lr, **train_means}
         last_epoch = epoch + 1 == cfg.epochs
-        if dd.main and val_seqs and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
-            metrics.update(_validate(model, loader, val_seqs, cfg, dev, lips, unit_factor))
-        metric = metrics.get(cfg.best_metric, metrics["train_rec"] if not val_seqs else None)
+        if dd.main and data.val and ((epoch + 1) % cfg.val_every == 0 or last_epoch):
+            metrics.update(_validate(self.model, self.loader, data.val, cfg, self.dev,
+                                     data.lips, data.unit_factor))
+        metric = metrics.get(cfg.best_metric, metrics["train_rec"] if not data.val else None)
         is_best = False
-        if dd.main and metric is not None and metric < best_value:
-            best_value, best_epoch, is_best = float(metric), epoch + 1, True
+        if dd.main and metric is not None and metric < loop.best_value:
+            loop.best_value, loop.best_epoch, is_best = float(metric), epoch + 1, True
         if dd.main:
-            metrics.update({"best_metric": cfg.best_metric, "best_value": best_value,
-                            "best_epoch": best_epoch,
-                            "train_sequences_per_s": run_seqs / max(train_time, 1e-9)})
-            summary = {"epoch": epoch + 1, "epochs": cfg.epochs, "global_step": global_step,
-                       "data": index.root.name, "seed": cfg.seed, "world_size": dd.world,
-                       "config": cfg.to_dict()}
-            kwargs = {"face_model_id": face_model_id, "units": units, "speakers": speakers,
-                      "centres": criterion.centres, "metrics": metrics, "training": summary}
-            save_checkpoint(out / "last", model, **kwargs)
-            if is_best:
-                save_checkpoint(out / "best", model, **kwargs)
-            acc = {}
-            save_state(epoch + 1, 0)
-            record({"event": "epoch", **{k: (round(v, 6) if isinstance(v, float) else v)
-                                         for k, v in metrics.items()}})
-        dd.barrier()
-        # a run without validation data keeps `best` = the lowest training L_rec
-    if dd.main:
-        record({"event": "end", "global_step": global_step, "best_epoch": best_epoch,
-                "best_value": best_value, "wall_s": round(time.perf_counter() - t_start, 3),
-                "train_s": round(train_time, 3),
-                "train_sequences_per_s": run_seqs / max(train_time, 1e-9)})
-    dd.barrier()
-    return result
+            metrics.update({"best_metric": cfg.best_metric, "best_value": loop.best_value,
+                            "best_epoch": loop.best_epoch,
+                            "train_sequences_per_s": self.timing.sequences_per_s()})
+        return metrics, is_best
 
 
-# ─────────────────────────────────── command line (torchrun) ───────────────────────────────────
+def train(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+          config: TrainConfig | str | os.PathLike[str] | None = None, resume: bool = False,
+          device: str | torch.device = "auto",
+          progress: Callable[[TrainProgress], None] | None = None,
+          log: Callable[[dict[str, Any]], None] | None = None, *, dataset: str = "auto",
+          force: bool = False) -> Path:
+    """Train StyleSpeaker on a corpus; returns ``out_dir/best`` (a checkpoint directory).
 
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m stylespeaker.model.train DATA -o OUT [--config F] [--resume]`` — also the
-    entry point for ``torchrun --nproc_per_node N -m stylespeaker.model.train …``."""
-    p = argparse.ArgumentParser(prog="python -m stylespeaker.model.train")
-    p.add_argument("data")
-    p.add_argument("-o", "--out", required=True)
-    p.add_argument("--config")
-    p.add_argument("--resume", action="store_true")
-    p.add_argument("--force", action="store_true")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--dataset", default="auto")
-    p.add_argument("--quiet", action="store_true")
-    a = p.parse_args(argv)
-
-    def show(pr: TrainProgress) -> None:
-        if not a.quiet and (pr.step == pr.steps_per_epoch or pr.global_step % 10 == 0):
-            print(f"epoch {pr.epoch}/{pr.epochs} step {pr.step}/{pr.steps_per_epoch} "
-                  f"loss {pr.loss:.4f} {pr.sequences_per_s:.1f} seq/s eta {pr.eta_s:.0f} s",
-                  file=sys.stderr, flush=True)
-
+    Args:
+        data_dir: a corpus folder (``open_dataset``; ``dataset`` gives the kind).
+        out_dir: the run folder (see the module docstring). It must not exist unless
+            ``resume`` (continue the run saved there) or ``force`` (start over: removed).
+        config: a :class:`TrainConfig`, a JSON file, or None (defaults). With ``resume`` the
+            saved run's config is used; a given config may differ only in ``epochs``,
+            ``save_every_steps``, ``log_every_steps`` and ``num_threads``.
+        device: ``auto`` (CUDA if available), ``cpu``, ``cuda``, ``cuda:N`` or a
+            :class:`torch.device` (:func:`~stylespeaker.common.device.resolve_device`). Under
+            DDP on CUDA each process uses ``cuda:LOCAL_RANK``.
+        progress: called after every optimiser step with a :class:`TrainProgress` (rank 0).
+        log: called with every record written to ``train_log.jsonl`` (rank 0).
+    Under torchrun (WORLD_SIZE > 1) every process runs this function: the training split is
+    sharded with a DistributedSampler, gradients and style-centre updates are averaged, and
+    only rank 0 writes.
+    Raises:
+        InputError: bad data, config, output folder or resume state (one line).
+    """
+    dev = resolve_device(device)
+    dd = _setup_distributed(dev)
+    if dev.type == "cuda" and dd.world > 1:
+        dev = torch.device("cuda", dd.local_rank)
+    prev_det = torch.are_deterministic_algorithms_enabled()
+    prev_threads = torch.get_num_threads()
     try:
-        best = train(a.data, a.out, a.config, resume=a.resume, device=a.device, progress=show,
-                     dataset=a.dataset, force=a.force)
-    except InputError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    if int(os.environ.get("RANK", "0")) == 0 and not a.quiet:
-        print(best)
-    return 0
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        return _run(Path(data_dir), Path(out_dir), config, resume, dev, dd, progress, log,
+                    dataset, force)
+    finally:
+        torch.use_deterministic_algorithms(prev_det)
+        torch.set_num_threads(prev_threads)
+        dd.close()          # after _run: its Trainer (and DDP wrapper) is gone
 
 
-if __name__ == "__main__":
-    raise SystemExit(main())
+def _run(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[str] | None,
+         resume: bool, dev: torch.device, dd: _Dist,
+         progress: Callable[[TrainProgress], None] | None,
+         log: Callable[[dict[str, Any]], None] | None, dataset: str, force: bool) -> Path:
+    timing = _Throughput(t_start=time.perf_counter())
+    cfg, state, info = _resolve_config(config, out, resume, force, dd)
+    if cfg.num_threads is not None:
+        torch.set_num_threads(cfg.num_threads)
+    trainer = Trainer(data_dir, out, cfg, dev, dd, dataset=dataset,
+                      resumed=info if resume else None, progress=progress, log=log,
+                      timing=timing)
+    if state is not None:
+        trainer.resume(state, info)
+    return trainer.fit()
 
 
-__all__ = ["TrainConfig", "TrainProgress", "main", "motion_rms", "train"]
+__all__ = ["TrainConfig", "TrainProgress", "is_main_process", "motion_rms", "train"]

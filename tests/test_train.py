@@ -178,7 +178,7 @@ def test_resume_without_state_and_force(corpus: Path, tmp_path: Path) -> None:
     out = tmp_path / "x"
     out.mkdir()
     (out / "junk.txt").write_text("x")
-    best = train(corpus, out, tiny(epochs=1), device="cpu", force=True)
+    best = train(corpus, out, tiny(epochs=1), device=torch.device("cpu"), force=True)
     assert best == out / "best" and not (out / "junk.txt").exists()
 
 
@@ -312,16 +312,26 @@ def test_not_a_checkpoint(tmp_path: Path) -> None:
 # ─────────────────────────────── DDP ───────────────────────────────
 
 
+def torchrun(*args: str, timeout: int = 240) -> subprocess.CompletedProcess[str]:
+    """Two CPU processes under torchrun (one intra-op thread each)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                           "--nproc_per_node", "2", *args],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
 def test_ddp_two_cpu_processes(corpus: Path, tmp_path: Path) -> None:
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps({**TINY, "epochs": 1, "batch_size": 4}))
     out = tmp_path / "ddp"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                        "--nproc_per_node", "2", "-m", "stylespeaker.model.train", str(corpus),
-                        "-o", str(out), "--config", str(cfg), "--device", "cpu", "--quiet"],
-                       capture_output=True, text=True, timeout=240, env=env)
+    out.mkdir()
+    (out / "junk.txt").write_text("x")           # --force: rank 0 empties it, all ranks wait
+    r = torchrun("-m", "stylespeaker.cli", "train", str(corpus), "-o", str(out),
+                 "--config", str(cfg), "--device", "cpu", "--force")
     assert r.returncode == 0, r.stderr[-3000:]
+    assert "terminate called" not in r.stderr
+    assert f"best checkpoint: {out / 'best'}" in r.stdout
+    assert not (out / "junk.txt").exists()
     ck = C.load_checkpoint(out)
     assert ck.path == out / "best"
     recs = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
@@ -330,3 +340,31 @@ def test_ddp_two_cpu_processes(corpus: Path, tmp_path: Path) -> None:
     assert start["world_size"] == 2 and start["steps_per_epoch"] == 2
     assert [r["event"] for r in recs].count("epoch") == 1     # only rank 0 writes
     assert C.load_train_state(out)[1]["world_size"] == 2
+
+
+GLOO_THREADS_AFTER_CLOSE = r"""
+import os, torch
+from torch import nn
+from stylespeaker.model.train import _setup_distributed
+dd = _setup_distributed(torch.device("cpu"))
+net = nn.parallel.DistributedDataParallel(nn.Linear(2, 2))
+del net
+dd.close()
+names = []
+for t in os.listdir("/proc/self/task"):
+    try:
+        names.append(open(f"/proc/self/task/{t}/comm").read().strip())
+    except OSError:
+        pass
+os.write(1, f"gloo threads: {sorted(n for n in names if 'gloo' in n)}\n".encode())  # atomic
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="lists threads in /proc")
+def test_ddp_teardown_stops_gloo_threads() -> None:
+    """After the process group is destroyed no gloo thread may be left: threads still alive
+    at interpreter shutdown made a rank abort now and then ("terminate called without an
+    active exception"), because the group outlived destroy_process_group."""
+    r = torchrun("--no-python", sys.executable, "-c", GLOO_THREADS_AFTER_CLOSE, timeout=120)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.count("gloo threads: []") == 2, r.stdout
