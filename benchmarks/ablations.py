@@ -21,7 +21,7 @@ that adapts has own-style LVE < swapped-style LVE). Variants (config overrides):
   (``style.centre_motion``) — a variant tried for real references, not kept.
 
 Runs are cached in RUNS_DIR (a finished run with its ``eval.json`` is not redone), trained as
-subprocesses of ``python -m stylespeaker.model.train``, ``--jobs`` at a time with one thread
+subprocesses of ``python -m stylespeaker.cli train``, ``--jobs`` at a time with one thread
 each. Writes ``docs/results/ablations.md`` and ``.json``.
 """
 
@@ -81,7 +81,7 @@ def run_one(data: str, runs: Path, variant: str, seed: int, epochs: int) -> dict
     t0 = time.time()
     if not (out / "run" / "best" / "model.safetensors").is_file():
         again = "--resume" if (out / "run" / "train_state.json").is_file() else "--force"
-        subprocess.run([sys.executable, "-m", "stylespeaker.model.train", data, "-o",
+        subprocess.run([sys.executable, "-m", "stylespeaker.cli", "train", data, "-o",
                         str(out / "run"), "--config", str(out / "ablation_config.json"),
                         "--quiet", again], check=True, env=env)
     train_s = time.time() - t0

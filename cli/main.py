@@ -278,7 +278,7 @@ def demo(
 
 @app.command(epilog="Examples:\n\n  stylespeaker train data/synth -o runs/default\n\n"
              "  stylespeaker train data/synth -o runs/default --resume   # after a stop\n\n"
-             "  torchrun --nproc_per_node 2 -m stylespeaker.model.train data/synth -o runs/ddp")
+             "  torchrun --nproc_per_node 2 -m stylespeaker.cli train data/synth -o runs/ddp")
 @cli_errors
 def train(
     data_dir: Annotated[Path, typer.Argument(help="A corpus (metadata.json, or FaceFormer "
@@ -295,10 +295,12 @@ def train(
     force: Force = False,
 ) -> None:
     """Train StyleSpeaker (seeded, resumable, validation each epoch, best checkpoint kept)."""
+    from stylespeaker.model.train import is_main_process
     from stylespeaker.model.train import train as run_training
 
     if config is not None and not config.is_file():
         raise InputError(config, "file not found")
+    quiet = quiet or not is_main_process()   # under torchrun only rank 0 reports
     with _progress(quiet, "training") as cb:
         def on_step(p) -> None:
             if cb:

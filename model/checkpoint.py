@@ -92,6 +92,22 @@ def _read_safetensors(path: Path, what: str) -> tuple[dict[str, Tensor], dict[st
     return tensors, {str(k): str(v) for k, v in meta.items()}, raw
 
 
+def _safetensors_bytes(tensors: Mapping[str, Tensor], metadata: Mapping[str, str]) -> bytes:
+    """``safetensors.torch.save`` with a reproducible header: the library writes the
+    ``__metadata__`` map in a random order (a Rust HashMap), so the same weights got a
+    different sha256 from save to save — and a style file's checkpoint sha256 must depend on
+    the weights only. The header is rewritten with sorted metadata keys, tensor entries in
+    the library's order, padded with spaces to a multiple of 8 bytes (the format's rule);
+    the tensor bytes are untouched."""
+    blob = st_save(dict(tensors), metadata=dict(metadata))
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8: 8 + n])
+    ordered = {"__metadata__": dict(sorted(header.pop("__metadata__", {}).items())), **header}
+    text = json.dumps(ordered, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + blob[8 + n:]
+
+
 def _check_finite(tensors: Mapping[str, Tensor], path: Path) -> None:
     for name, t in tensors.items():
         if t.is_floating_point() and not bool(torch.isfinite(t).all()):
@@ -201,7 +217,7 @@ def save_checkpoint(out_dir: str | os.PathLike[str], model: StyleSpeaker, *,
     if mu.dim() != 2 or mu.shape != (len(speakers), cfg.style.d_s):
         raise InputError(out_dir, f"centres have shape {tuple(mu.shape)}, expected "
                                   f"({len(speakers)}, {cfg.style.d_s})")
-    blob = st_save(tensors, metadata={"format": FORMAT, "version": str(VERSION)})
+    blob = _safetensors_bytes(tensors, {"format": FORMAT, "version": str(VERSION)})
     meta = {
         "format": FORMAT, "version": VERSION,
         "model": cfg.to_dict(),
@@ -332,8 +348,8 @@ def save_train_state(out_dir: str | os.PathLike[str], tensors: Mapping[str, Tens
     d.mkdir(parents=True, exist_ok=True)
     text = json.dumps(dict(info), allow_nan=False, sort_keys=True)
     clean = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
-    blob = st_save(clean, metadata={"format": STATE_FORMAT, "version": str(VERSION),
-                                    "info": text})
+    blob = _safetensors_bytes(clean, {"format": STATE_FORMAT, "version": str(VERSION),
+                                      "info": text})
     with atomic_path(d / STATE, force=True) as tmp:
         tmp.write_bytes(blob)
     with atomic_path(d / STATE_JSON, force=True) as tmp:

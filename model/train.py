@@ -2,7 +2,9 @@
 
     best = train("corpus/", "runs/default", TrainConfig(epochs=50))        # → runs/default/best
     best = train("corpus/", "runs/default", "train.json", resume=True)     # continue a run
-    torchrun --nproc_per_node 2 -m stylespeaker.cli train corpus/ -o runs/ddp   # DDP (gloo)
+
+DDP (gloo on CPU, NCCL on CUDA): run the command line's ``train`` under ``torchrun``
+(``docs/training.md``); every process calls :func:`train`, rank 0 writes the outputs.
 
 Output folder ``out_dir``:
 

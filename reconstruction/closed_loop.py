@@ -1,7 +1,7 @@
 """Closed-loop evaluation of the front end: a reconstruction scored against a known truth.
 
 The truth is a face-model motion with a known pose — what a rendered synthetic clip was made
-of (``stylespeaker.model.corpus.synthetic_video``: ``SyntheticClip.truth()``) — given as
+of (``SyntheticClip.truth()`` in the corpus package's ``synthetic_video``) — given as
 arrays (:class:`Truth`), so this module needs nothing above ``reconstruction/``. The
 reconstruction is the ``MeshSequence`` fields of the front end (or a ``fit_track`` result)
 at the truth's frame rate, frame j at j / fps. Used by ``benchmarks/bench_closed_loop.py``

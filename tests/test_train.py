@@ -217,6 +217,21 @@ def test_checkpoint_round_trip_bitwise(tmp_path: Path) -> None:
     assert not rebuilt.training
 
 
+def test_checkpoint_bytes_depend_on_the_weights_only(tmp_path: Path) -> None:
+    """The same weights give the same model.safetensors bytes (so the same sha256 in style
+    files) at every save; safetensors itself writes its metadata map in a random order."""
+    import safetensors.torch as st
+
+    digests = {C.sha256_file(saved(tmp_path / f"r{i}") / C.WEIGHTS) for i in range(6)}
+    assert len(digests) == 1
+    raw = (tmp_path / "r0" / "ck" / C.WEIGHTS).read_bytes()
+    n = int.from_bytes(raw[:8], "little")
+    assert n % 8 == 0 and raw[8:9] == b"{"
+    header = json.loads(raw[8: 8 + n])
+    assert list(header["__metadata__"]) == sorted(header["__metadata__"])
+    assert_same(st.load(raw), tiny_model().state_dict())   # still a valid safetensors file
+
+
 def one_line(e: pytest.ExceptionInfo[InputError]) -> str:
     msg = str(e.value)
     assert "\n" not in msg
@@ -330,6 +345,7 @@ def test_ddp_two_cpu_processes(corpus: Path, tmp_path: Path) -> None:
                  "--config", str(cfg), "--device", "cpu", "--force")
     assert r.returncode == 0, r.stderr[-3000:]
     assert "terminate called" not in r.stderr
+    assert r.stdout.count("best checkpoint:") == 1             # rank 0 only
     assert f"best checkpoint: {out / 'best'}" in r.stdout
     assert not (out / "junk.txt").exists()
     ck = C.load_checkpoint(out)
