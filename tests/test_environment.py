@@ -95,3 +95,17 @@ def test_layering_in_source(layer, forbidden):
         for up in forbidden:
             assert f"stylespeaker.{up}" not in text, f"{f} imports the higher layer {up}"
             assert f"from ..{up}" not in text and f"from ...{up}" not in text, f
+
+
+def test_no_function_over_80_lines():
+    """The structure rule (docs/architecture.md): split long functions by responsibility."""
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "long_functions.py"
+    spec = importlib.util.spec_from_file_location("long_functions", script)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.long_functions(80) == []
+    # the check itself sees long functions (it would fail on the code before the split)
+    assert mod.long_functions(60), "the scan found no function at all over 60 lines"
