@@ -216,7 +216,7 @@ def animate_batch(audio_dir: str | os.PathLike[str], style: StyleLike | Sequence
 
     def one(path: Path, target: Path) -> Path:
         seq = animate(path, styles, im, weights=weights, fps=fps, on_warning=lambda _w: None)
-        return export(seq, target, f, audio=path, force=force)
+        return export(seq, target, f, audio=path, force=force, device=im.device)
 
     return run_batch(inputs, out, f, one, BatchResult(skipped=others, warnings=warnings), force,
                      progress, "files")

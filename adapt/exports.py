@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path, check_output
@@ -519,7 +520,8 @@ def resolve_format(out: str | os.PathLike[str], fmt: str | None = None) -> str:
 
 def export(seq: MeshSequence, out: str | os.PathLike[str], fmt: str | None = None, *,
            audio: AudioInput | None = None, force: bool = False, face_model: Any = None,
-           progress: Counter | None = None, size: int | tuple[int, int] = 512) -> Path:
+           progress: Counter | None = None, size: int | tuple[int, int] = 512,
+           device: str | torch.device | None = None) -> Path:
     """Write ``seq`` to ``out`` in one of :data:`FORMATS`.
 
     Args:
@@ -535,6 +537,7 @@ def export(seq: MeshSequence, out: str | os.PathLike[str], fmt: str | None = Non
         progress: ``progress(done, total)``: per rendered chunk for ``mp4``; called once with
             ``(T, T)`` when any other format is written.
         size: ``mp4`` frame size (int or (width, height)).
+        device: where ``mp4`` frames are rendered (``auto`` | ``cpu`` | ``cuda``; default CPU).
 
     Returns:
         ``Path(out)``.
@@ -551,7 +554,8 @@ def export(seq: MeshSequence, out: str | os.PathLike[str], fmt: str | None = Non
     if f == "mp4":
         from ..reconstruction.render import render_mesh_sequence
 
-        render_mesh_sequence(seq, out, audio=audio, force=force, progress=progress, size=size)
+        render_mesh_sequence(seq, out, audio=audio, force=force, progress=progress, size=size,
+                             device=device)
         return Path(out)
     if f == "npz":
         seq.save(out, force=force)

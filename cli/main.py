@@ -497,7 +497,7 @@ def animate(
         seq = run_animate(audio, list(style), im, weights=w, fps=fps,
                           progress=_stage_progress(cb),
                           on_warning=lambda m: typer.echo(f"warning: {m}", err=True))
-    export(seq, output, fmt, audio=audio, force=force)
+    export(seq, output, fmt, audio=audio, force=force, device=im.device)
     if not quiet:
         typer.echo(f"wrote {output}: {seq.num_frames} frames at {seq.fps:g} fps")
 

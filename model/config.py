@@ -192,8 +192,15 @@ class ModelConfig:
     inference: InferenceConfig = field(default_factory=InferenceConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready nested dict of every field (round-trips through :meth:`from_dict`)."""
-        return dataclasses.asdict(self)
+        """A JSON-ready nested dict of every field (round-trips through :meth:`from_dict`).
+
+        The ``inference`` section is left out while it holds the defaults, so a checkpoint
+        trained with default settings keeps the ``config.json`` that earlier versions of the
+        toolkit (which do not know the section) can read."""
+        d = dataclasses.asdict(self)
+        if self.inference == InferenceConfig():
+            del d["inference"]
+        return d
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<model config>") -> ModelConfig:

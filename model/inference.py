@@ -125,10 +125,12 @@ def reference_windows(T: int, window: int) -> list[tuple[int, int]]:
 
 
 class InferenceModel:
-    """A network in eval mode on a device, with its :class:`InferenceSettings`.
+    """A network on a device, with its :class:`InferenceSettings`.
 
     Args:
-        network: the :class:`StyleSpeaker` (moved to ``device``).
+        network: the :class:`StyleSpeaker` (moved to ``device``; its train/eval mode is left
+            as it is — :meth:`load` builds it in eval mode, ``evaluate`` switches a training
+            network to eval mode and back).
         device: ``auto`` | ``cpu`` | ``cuda[:N]`` | a torch device.
         settings: default: :meth:`InferenceSettings.of` the network's config.
         checkpoint: the checkpoint it came from (None for a network built in memory).
@@ -251,6 +253,11 @@ class InferenceModel:
             progress: ``progress("windows", done, total)`` after each generated window.
         """
         T = self.num_frames(len(samples)) if num_frames is None else int(num_frames)
+        emb = self.network.speaker_embedding
+        if style is None and emb is not None and speaker_id is not None \
+                and not -1 <= int(speaker_id) < emb.shape[0]:
+            raise ValueError(f"speaker_id {speaker_id} is not one of the {emb.shape[0]} "
+                             "training speakers (−1 = the mean speaker)")
         sr, fps, s = self.sample_rate, self.fps, self.settings
         W = max(int(round(s.window_s * fps)), 2)
         ov = min(max(int(round(s.overlap_s * fps)), 0), W - 1)

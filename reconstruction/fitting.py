@@ -50,6 +50,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from stylespeaker.common.device import resolve_device
+
 from .face_model import FaceModel, load_face_model
 from .rig_fit import similarity_align
 
@@ -683,7 +685,7 @@ def fit_track(landmarks: np.ndarray | Tensor, valid: np.ndarray | Tensor | None 
         ValueError: T < 2 (a neutral face cannot be told from an expression with one frame),
             wrong shapes, or no valid frame.
     """
-    dev = torch.device(device)
+    dev = resolve_device(device)
     with _cpu_threads(cpu_threads if dev.type == "cpu" else None):
         return _fit_track(landmarks, valid, times, face_model, options or FitOptions(), dev)
 

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from stylespeaker.common.device import resolve_device
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import check_output
 from stylespeaker.common.progress import Counter
@@ -888,7 +889,8 @@ def render_sequence(vertices: ArrayLike, faces: ArrayLike, fps: float,
         progress: called as ``progress(frames_done, total)`` after each chunk.
         chunk: frames rasterised per batch (memory ~ chunk x 30 MB at 512 x 512).
         crf, preset: libx264 quality and speed.
-        device: where to render (default: where ``vertices`` live, CPU for numpy).
+        device: where to render: ``auto`` | ``cpu`` | ``cuda[:N]`` | a torch device
+            (default: where ``vertices`` live, CPU for numpy).
     Returns:
         the output path.
     Raises:
@@ -897,7 +899,7 @@ def render_sequence(vertices: ArrayLike, faces: ArrayLike, fps: float,
     """
     v = _as_float_tensor(vertices, "vertices")
     if device is not None:
-        v = v.to(device)
+        v = v.to(resolve_device(device))
     if v.dim() == 2:
         v = v.unsqueeze(0)
     if v.dim() != 3 or v.shape[-1] != 3 or v.shape[0] == 0:

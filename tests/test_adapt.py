@@ -234,36 +234,48 @@ def test_animate_too_short(world, style, tmp_path):
         animate(_wav(tmp_path / "short.wav", 0.01), [style], lm)
 
 
-@pytest.mark.real
-def test_animate_silence_is_a_still_face(real_dir, tmp_path, device):
-    """Digital silence gives an almost still face (a small steady offset from the template),
-    speech does not: measured with the shipped checkpoint (the one-epoch test model has not
-    learnt to move yet), style from a real reference's zero style vector."""
+def _shipped_zero_style(device: str):
+    """The shipped checkpoint (the one-epoch test model has not learnt to move yet) and a
+    style with S_r = 0 on a zero template."""
     from stylespeaker.adapt.style_file import CheckpointRef, StyleFile
     from stylespeaker.model.checkpoint import shipped_checkpoint_dir
 
     im = load_model(shipped_checkpoint_dir(), device)
     c = im.checkpoint
-    st = StyleFile(name="zero", checkpoint=CheckpointRef("default", c.sha256, c.config.style.d_s,
+    d = c.config.style.d_s
+    st = StyleFile(name="zero", checkpoint=CheckpointRef("default", c.sha256, d,
                                                          c.config.style.primitives),
-                   speaker_style=np.zeros(c.config.style.d_s),
-                   primitive_weights=im.primitive_weights(np.zeros(c.config.style.d_s)),
-                   template=c.centres.new_zeros(c.num_vertices, 3).numpy())
+                   speaker_style=np.zeros(d), primitive_weights=im.primitive_weights(np.zeros(d)),
+                   template=np.zeros((c.num_vertices, 3), np.float32))
+    return im, st
+
+
+def _spread_mm(seq: MeshSequence) -> float:      # the most any vertex moves (temporal std)
+    return 1000 * float(seq.motion.std(axis=0).max())
+
+
+def _lip_range_mm(seq: MeshSequence) -> float:   # inner-lip gap: 13 upper, 14 lower centre
+    gap = seq.vertices[:, 13, 1] - seq.vertices[:, 14, 1]
+    return 1000 * float(gap.max() - gap.min())
+
+
+def test_animate_silence_is_a_still_face(tmp_path, device):
+    """Digital silence gives an almost still face: a small steady offset from the template."""
+    im, st = _shipped_zero_style(device)
+    sil = animate(_wav(tmp_path / "s.wav", 2.0, "silence"), [st], im)
+    assert sil.num_frames == 60 and np.isfinite(sil.vertices).all()
+    assert _spread_mm(sil) < 0.5 and _lip_range_mm(sil) < 2.0       # measured 0.14, 0.98
+    assert 1000 * np.abs(sil.motion.mean(axis=0)).max() < 2.0         # a small offset
+
+
+@pytest.mark.real
+def test_animate_speech_moves_where_silence_does_not(real_dir, tmp_path, device):
+    """…while real speech opens and closes the mouth by millimetres."""
+    im, st = _shipped_zero_style(device)
     sil = animate(_wav(tmp_path / "s.wav", 2.0, "silence"), [st], im)
     speech = animate(real_dir / "speech" / SPEECH, [st], im)
-    assert sil.num_frames == 60 and np.isfinite(sil.vertices).all()
-
-    def spread_mm(seq: MeshSequence) -> float:     # the most any vertex moves (temporal std)
-        return 1000 * float(seq.motion.std(axis=0).max())
-
-    def lip_range_mm(seq: MeshSequence) -> float:  # inner-lip gap: 13 upper, 14 lower centre
-        gap = seq.vertices[:, 13, 1] - seq.vertices[:, 14, 1]
-        return 1000 * float(gap.max() - gap.min())
-
-    assert spread_mm(sil) < 0.5 and lip_range_mm(sil) < 2.0         # measured 0.14, 0.98
-    assert spread_mm(speech) > 5 * spread_mm(sil)                     # measured 2.8 mm
-    assert lip_range_mm(speech) > 4.0                                 # measured 8.6 mm
-    assert 1000 * np.abs(sil.motion.mean(axis=0)).max() < 2.0         # a small offset
+    assert _spread_mm(speech) > 5 * _spread_mm(sil)                   # measured 2.8 mm
+    assert _lip_range_mm(speech) > 4.0                                # measured 8.6 mm
 
 
 def test_animate_long_audio_windows(world, style, tmp_path):

@@ -57,11 +57,21 @@ def _animate_like_evaluate(im: InferenceModel, index, split: str) -> dict[str, d
     return rows
 
 
-@pytest.mark.parametrize("split", ["test-a", "test-b"])
-def test_evaluate_equals_animate(small_corpus, tiny_run, split, device):
+@pytest.mark.parametrize("split,windowed", [("test-a", False), ("test-b", False),
+                                            ("test-b", True)])
+def test_evaluate_equals_animate(small_corpus, tiny_run, split, windowed, device):
+    """Also with windows shorter than the sentences and the references, so that the windowed
+    paths (audio cross-fades, reference windows) are the ones both callers must share."""
     index = open_dataset(small_corpus)
     im = InferenceModel.load(tiny_run / "best", device)
+    if windowed:
+        whole = evaluate(im, index, split)
+        im = im.with_settings(window_s=1.0, overlap_s=0.3, reference_frames=20)
+        longest = max(index.load(i).vertices.shape[0] for i in index.split(split))
+        assert longest > 2 * 30 * im.settings.window_s       # several windows per sentence
     result = evaluate(im, index, split)
+    if windowed:   # the windows really changed the motion
+        assert result["metrics"]["lve_mm"] != whole["metrics"]["lve_mm"]
     by_hand = _animate_like_evaluate(im, index, split)
     assert [r["id"] for r in result["per_sequence"]] == list(by_hand)
     for row in result["per_sequence"]:
