@@ -74,6 +74,18 @@ def lip_motion_error(fm, d: dict, fit) -> float:
     return float(np.sqrt(((true - got) ** 2).mean()) / np.sqrt((true**2).mean()))
 
 
+def test_device_names_like_every_command(fm, device):
+    """``device="auto"`` (and the test run's --device) is resolved like everywhere else, the
+    same fit as on the CPU; an unknown name is the one-line --device error."""
+    d = synth()
+    cpu = fit_track(d["lm"], None, d["times"], fm)
+    for name in ("auto", device):
+        got = fit_track(d["lm"], None, d["times"], fm, device=name)
+        np.testing.assert_allclose(got.vertices, cpu.vertices, atol=1e-4)
+    with pytest.raises(InputError, match="--device"):
+        fit_track(d["lm"], None, d["times"], fm, device="tpu")
+
+
 def test_closed_loop_pose_scale_lips(fm):
     d = synth()
     fit = fit_track(d["lm"], None, d["times"], fm)

@@ -273,7 +273,7 @@ def test_audio_video_alignment(tmp_path):
     sf.write(wav, wave, rate)
     for src, name in ((wav, "file.mp4"), ((wave, rate), "array.mp4")):
         out = render_sequence(seq, f, fps, tmp_path / name, audio=src, size=64,
-                              camera=OrthographicCamera(half_height=0.1))
+                              camera=OrthographicCamera(half_height=0.1), device="auto")
         frames = decode_video(out)
         assert frames.shape[0] == T
         lit = np.nonzero(covered(frames).sum((1, 2)) > 50)[0]
