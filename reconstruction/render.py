@@ -889,8 +889,7 @@ def render_sequence(vertices: ArrayLike, faces: ArrayLike, fps: float,
         progress: called as ``progress(frames_done, total)`` after each chunk.
         chunk: frames rasterised per batch (memory ~ chunk x 30 MB at 512 x 512).
         crf, preset: libx264 quality and speed.
-        device: where to render: ``auto`` | ``cpu`` | ``cuda[:N]`` | a torch device
-            (default: where ``vertices`` live, CPU for numpy).
+        device: ``auto`` | ``cpu`` | ``cuda[:N]`` (default: where ``vertices`` live).
     Returns:
         the output path.
     Raises:
