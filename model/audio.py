@@ -1,14 +1,16 @@
 """Audio encoders: waveform (B, N) at 16 kHz → features A (B, T, d_a) at the motion frame rate.
 
-Two encoders share one interface (:class:`AudioEncoder`):
+Three encoders share one interface (:class:`AudioEncoder`):
 
 - ``mel`` (built in): log-mel spectrogram (STFT and mel filterbank in plain torch, 100 frames/s)
   followed by a small residual dilated-conv network trained from scratch. Convolutions only,
   so cost and memory are linear in the audio length.
 - ``wavlm``: transformers' ``WavLMModel.from_pretrained`` (local directory or hub id) with its
   convolutional feature encoder frozen (the paper), features at ~50 frames/s.
+- ``whisper``: Whisper tiny.en's encoder (CTranslate2, frozen, 50 frames/s) with a small
+  trainable adapter; in :mod:`stylespeaker.model.whisper` (extra ``whisper``).
 
-Both resample their features to the motion frames by linear interpolation *in time*: motion
+All resample their features to the motion frames by linear interpolation *in time*: motion
 frame t (time t / fps seconds) reads the feature frame at position (t / fps − offset) · rate,
 where ``rate`` is the feature frame rate and ``offset`` the time of feature frame 0.
 
@@ -259,9 +261,14 @@ class WavLMAudioEncoder(AudioEncoder):
 
 
 def build_audio_encoder(cfg: AudioEncoderConfig) -> AudioEncoder:
-    """The encoder named by ``cfg.kind`` (``mel`` or ``wavlm``)."""
+    """The encoder named by ``cfg.kind`` (``mel``, ``wavlm`` or ``whisper``)."""
     if cfg.kind == "mel":
         return MelAudioEncoder(cfg)
     if cfg.kind == "wavlm":
         return WavLMAudioEncoder(cfg)
+    if cfg.kind == "whisper":
+        # imported here: whisper.py builds on this module (and needs an optional extra)
+        from .whisper import WhisperAudioEncoder
+
+        return WhisperAudioEncoder(cfg)
     raise ConfigError(os.fspath("<audio>"), f"unknown audio encoder kind {cfg.kind!r}")

@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 
 from stylespeaker.common.errors import InputError
 
-AUDIO_KINDS = ("mel", "wavlm")
+AUDIO_KINDS = ("mel", "wavlm", "whisper")
 FEEDBACK_KINDS = ("none", "motion")
 INFUSION_KINDS = ("primitives", "additive")
 STYLE_SOURCES = ("reference", "onehot")
@@ -33,11 +33,12 @@ class ConfigError(InputError):
 
 @dataclass
 class AudioEncoderConfig:
-    """Audio encoder: ``mel`` (built in, trained from scratch) or ``wavlm`` (transformers).
+    """Audio encoder: ``mel`` (built in, trained from scratch), ``wavlm`` (transformers) or
+    ``whisper`` (Whisper tiny.en's frozen encoder in CTranslate2 + a trainable adapter).
 
     Attributes:
-        kind: ``"mel"`` or ``"wavlm"``.
-        sample_rate: Hz of the input waveform (16000 for both encoders).
+        kind: ``"mel"``, ``"wavlm"`` or ``"whisper"``.
+        sample_rate: Hz of the input waveform (16000 for every encoder; ``whisper`` needs it).
         n_fft: STFT size in samples (400 = 25 ms at 16 kHz).
         hop_length: STFT hop in samples (160 = 10 ms → 100 feature frames/s, above any
             motion frame rate in use: 25, 30, 60 fps).
@@ -45,6 +46,8 @@ class AudioEncoderConfig:
         width: channels of the mel network = d_a, the audio feature size it outputs.
         layers: residual dilated-conv blocks of the mel network (dilations 1, 2, 4, ...).
         kernel_size: their kernel (odd).
+            ``whisper`` uses width, layers and kernel_size for its adapter; its log-mel is
+            Whisper's own (n_fft, hop_length, n_mels, f_min and f_max do not apply).
         wavlm: local directory or hub id for ``WavLMModel.from_pretrained``.
         freeze_feature_encoder: keep WavLM's convolutional feature encoder frozen (the paper).
         normalize_waveform: zero-mean / unit-variance each waveform before WavLM (over its
@@ -225,6 +228,8 @@ class ModelConfig:
                                     f"not {a.kind!r}"),
             (a.kind != "wavlm" or bool(a.wavlm), "audio.wavlm (a local directory or hub id) "
                                                  "is required when audio.kind is 'wavlm'"),
+            (a.kind != "whisper" or a.sample_rate == 16000,
+             "audio.sample_rate must be 16000 when audio.kind is 'whisper'"),
             (a.sample_rate > 0 and a.hop_length > 0 and a.n_fft >= a.hop_length,
              "audio needs sample_rate > 0, hop_length > 0 and n_fft >= hop_length"),
             (a.sample_rate / a.hop_length >= m.fps,

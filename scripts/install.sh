@@ -14,6 +14,6 @@ VENV=${VENV:-.venv}
 [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
 PIP=("$VENV/bin/python" -m pip --disable-pip-version-check -q)
 start=$(date +%s)
-"${PIP[@]}" install -c constraints.txt -e ".[dev,tts,wavlm]"
+"${PIP[@]}" install -c constraints.txt -e ".[dev,tts,wavlm,whisper]"
 "${PIP[@]}" install -c constraints.txt --no-deps mediapipe==0.10.21
 echo "stylespeaker: environment ready in $VENV ($(( $(date +%s) - start )) s)"
