@@ -254,14 +254,21 @@ def _stitch(windows: list[np.ndarray], starts: list[int], frames: int) -> np.nda
 
 def _encode_windows(model: Any, chunks: list[Tensor]) -> list[np.ndarray]:
     """Unpadded windows (n_k,) → features (n_k / 320, 384) each, minus the silence features
-    at the same positions. Windows of equal length share one encoder call."""
+    at the same positions.
+
+    Windows of equal length share an encoder call, at most 30 s of audio per call: the
+    encoder's attention maps grow with batch × length² (10 min of audio as 20 windows in
+    one call peaked at 2.1 GB of process memory; one window per call, at 0.65 GB)."""
     out: list[np.ndarray] = [np.empty(0)] * len(chunks)
     silence = silence_features(model)
     for n in sorted({c.shape[0] for c in chunks}):
-        idx = [i for i, c in enumerate(chunks) if c.shape[0] == n]
-        enc = _encode(model, whisper_log_mel(torch.stack([chunks[i] for i in idx])))
-        for i, e in zip(idx, enc, strict=True):
-            out[i] = e - silence[:len(e)]
+        same = [i for i, c in enumerate(chunks) if c.shape[0] == n]
+        per_call = max(1, WINDOW_SAMPLES // n)
+        for j in range(0, len(same), per_call):
+            idx = same[j:j + per_call]
+            enc = _encode(model, whisper_log_mel(torch.stack([chunks[i] for i in idx])))
+            for i, e in zip(idx, enc, strict=True):
+                out[i] = e - silence[:len(e)]
     return out
 
 
