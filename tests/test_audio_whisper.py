@@ -196,18 +196,10 @@ class TestEncoder:
         torch.testing.assert_close(out.cpu().float(), ref, rtol=0, atol=1e-4)
 
     def test_stylespeaker_forward_and_generate(self) -> None:
-        from stylespeaker.model.network import StyleSpeaker
-
-        V, fps = 12, 30.0
-        cfg = ModelConfig.from_dict({
-            "audio": {"kind": "whisper", "width": 16, "layers": 1},
-            "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "dropout": 0.0},
-            "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
-                      "tcn_kernel": 3},
-            "mesh": {"num_vertices": V, "fps": fps, "motion_scale": 0.01}})
-        assert ModelConfig.from_dict(cfg.to_dict()).audio.kind == "whisper"
+        V = 12
         torch.manual_seed(0)
-        model = StyleSpeaker(cfg).eval()
+        model = _whisper_stylespeaker(V).eval()
+        assert ModelConfig.from_dict(model.config.to_dict()).audio.kind == "whisper"
         g = torch.Generator().manual_seed(1)
         audio = torch.zeros(2, SR)
         audio[0] = torch.from_numpy(_speechlike(1.0)).float()
@@ -228,6 +220,30 @@ class TestEncoder:
             alone = model.generate(audio[1:, :SR // 2], template[1:], ref[1:])
         assert gen.vertices.shape == (2, 30, V, 3) and torch.isfinite(gen.vertices).all()
         torch.testing.assert_close(gen.vertices[1, :15], alone.vertices[0], rtol=0, atol=1e-5)
+
+    def test_checkpoint_round_trip(self, tmp_path) -> None:
+        from stylespeaker.model import checkpoint as C
+
+        torch.manual_seed(0)
+        model = _whisper_stylespeaker(10)
+        path = C.save_checkpoint(tmp_path / "ck", model, face_model_id="fm-test", units="m",
+                                 speakers=["a", "b"], centres=torch.eye(2, 8))
+        ck = C.load_checkpoint(path)
+        assert ck.config.audio.kind == "whisper" and ck.meta["audio_encoder"]["kind"] == "whisper"
+        assert not any("whisper" in k for k in ck.state_dict)   # the encoder is not ours to save
+        for k, v in model.state_dict().items():
+            assert torch.equal(ck.state_dict[k], v), k
+
+
+def _whisper_stylespeaker(V: int) -> torch.nn.Module:
+    """A tiny StyleSpeaker with audio.kind "whisper" (adapter width 16, one block)."""
+    from stylespeaker.model.network import StyleSpeaker
+
+    return StyleSpeaker(ModelConfig.from_dict({
+        "audio": {"kind": "whisper", "width": 16, "layers": 1},
+        "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "dropout": 0.0},
+        "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16, "tcn_kernel": 3},
+        "mesh": {"num_vertices": V, "fps": 30.0, "motion_scale": 0.01}}))
 
 
 class TestErrors:
