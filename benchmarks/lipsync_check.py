@@ -550,6 +550,15 @@ def run(a: Any, log: Callable[[str], None]) -> dict[str, Any]:
             "heldout_ids": list(held), "clips": rows}
 
 
+def json_safe(x: Any) -> Any:
+    """``x`` with every NaN float replaced by None (strict JSON has no NaN)."""
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [json_safe(v) for v in x]
+    return None if isinstance(x, float) and np.isnan(x) else x
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = _bench.parser(__doc__, out=_bench.DOCS, checkpoint=True, threads=True)
     ap.add_argument("--quick", action="store_true", help="a few clips per group (for a test)")
@@ -561,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
     page = a.out / "lipsync.md"
     _bench.write_report(a.out, "lipsync", _bench.with_notes(
         markdown(res), page, "<!-- notes -->", new="\n## Discussion\n\n(to be written)\n"),
-        res)
+        json_safe(res))
     print(markdown(res))
     return 0
 

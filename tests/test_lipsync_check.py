@@ -105,3 +105,8 @@ def test_group_summary_pools_bilabials() -> None:
     assert g["model"]["closure_rel"] == pytest.approx(1.0)
     assert g["gap_r"] == pytest.approx(0.3)
     assert g["reconstruction"]["bilabials"] == 0
+
+
+def test_json_safe_replaces_nan() -> None:
+    assert lc.json_safe({"a": [1.0, float("nan")], "b": {"c": float("nan")}, "d": "x"}) == \
+        {"a": [1.0, None], "b": {"c": None}, "d": "x"}
