@@ -47,7 +47,7 @@ REAL_VIDEO = REAL / "video"
 REAL_SPEECH = REAL / "speech"
 """Real LibriVox recordings (``*.wav``) with their phone alignments (``*.phone.json``)."""
 GRID_S1 = SHARED_DATA / "grid_s1"
-"""GRID speaker 1 (``video/*.mpg`` and alignments); no benchmark reads it yet."""
+"""GRID speaker 1 (``video/*.mpg``, alignments): the held-out set of lipsync_check.py."""
 
 
 # ───────────────────────────────────────── command line ─────────────────────────────────────────
