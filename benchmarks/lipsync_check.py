@@ -55,45 +55,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when lo
 import _bench
 from real_speech_check import BILABIALS, CLOSED_MM, OPEN_VOWELS, phone_frames
 
+from stylespeaker.model.corpus import grid
+
 REL_CLOSED = 0.35
 """Closure (b): closed when the opening is below this fraction of the open-vowel opening."""
-HOLDOUT_EVERY = 9
-"""The held-out grid_s1 split: ids whose index in sorted order is a multiple of this."""
-GRID_UNITS_PER_S = 25000.0
-"""GRID ``.align`` times are in 1/25000 s."""
 BAR_CLOSURE = 0.85
 BAR_GAP_MARGIN = 0.15
 BAR_HELDOUT_GAP_R = 0.7
 BAR_LIP_ERROR_CUT = 0.25
-
-# The ARPAbet of the 51 GRID words (command, colour, preposition, letter, digit, adverb).
-GRID_WORDS: dict[str, tuple[str, ...]] = {
-    **{w: tuple(p.split()) for w, p in {
-        "bin": "B IH N", "lay": "L EY", "place": "P L EY S", "set": "S EH T",
-        "blue": "B L UW", "green": "G R IY N", "red": "R EH D", "white": "W AY T",
-        "at": "AE T", "by": "B AY", "in": "IH N", "with": "W IH DH",
-        "zero": "Z IH R OW", "one": "W AH N", "two": "T UW", "three": "TH R IY",
-        "four": "F AO R", "five": "F AY V", "six": "S IH K S", "seven": "S EH V AH N",
-        "eight": "EY T", "nine": "N AY N",
-        "again": "AH G EH N", "now": "N AW", "please": "P L IY Z", "soon": "S UW N",
-    }.items()},
-    **{w: tuple(p.split()) for w, p in zip("abcdefghijklmnopqrstuvxyz", (
-        "EY", "B IY", "S IY", "D IY", "IY", "EH F", "JH IY", "EY CH", "AY", "JH EY", "K EY",
-        "EH L", "EH M", "EH N", "OW", "P IY", "K Y UW", "AA R", "EH S", "T IY", "Y UW", "V IY",
-        "EH K S", "W AY", "Z IY"), strict=True)},
-}
-
-# GRID file names spell the sentence by initials (digits as digits, zero as z).
-_GRID_SLOTS: tuple[dict[str, str], ...] = (
-    {"b": "bin", "l": "lay", "p": "place", "s": "set"},
-    {"b": "blue", "g": "green", "r": "red", "w": "white"},
-    {"a": "at", "b": "by", "i": "in", "w": "with"},
-    {c: c for c in "abcdefghijklmnopqrstuvxyz"},
-    {**{str(i): w for i, w in enumerate(("zero", "one", "two", "three", "four", "five", "six",
-                                          "seven", "eight", "nine"))}, "z": "zero"},
-    {"a": "again", "n": "now", "p": "please", "s": "soon"},
-)
-
 
 @dataclass(frozen=True)
 class Phone:
@@ -108,49 +77,19 @@ class Phone:
 
 
 def grid_s1_validation_ids(ids: Sequence[str] | None = None) -> list[str]:
-    """The held-out grid_s1 clips: every ``HOLDOUT_EVERY``-th id in sorted order (index 0, 9,
-    18, ...). ``ids`` default: the stems of ``../shared/data/grid_s1/align/*.align`` (450 →
-    50 ids). Training must exclude exactly these."""
+    """The held-out grid_s1 clips (:func:`stylespeaker.model.corpus.grid.validation_ids`:
+    every 9th id in sorted order). ``ids`` default: the stems of
+    ``../shared/data/grid_s1/align/*.align`` (450 → 50 ids). Training must exclude these."""
     if ids is None:
         ids = [p.stem for p in (_bench.GRID_S1 / "align").glob("*.align")]
-    return sorted(ids)[::HOLDOUT_EVERY]
+    return grid.validation_ids(ids)
 
 
-def read_grid_align(path: str | Path) -> list[tuple[str, float, float]]:
-    """Words of a GRID ``.align`` file as (word, start_s, end_s), silence (``sil``, ``sp``)
-    left out."""
-    out = []
-    for line in Path(path).read_text().split("\n"):
-        parts = line.split()
-        if len(parts) == 3 and parts[2] not in ("sil", "sp"):
-            out.append((parts[2], int(parts[0]) / GRID_UNITS_PER_S,
-                        int(parts[1]) / GRID_UNITS_PER_S))
-    return out
-
-
-def grid_word_phones(words: Sequence[tuple[str, float, float]]) -> list[Phone]:
-    """Phones of timed GRID words: each word's phones (:data:`GRID_WORDS`) share its span
-    equally, so a word-initial /b p/ covers the word's first 1/n and the /m/ of the letter m
-    its second half. Why equal shares: GRID gives word times only; the window is widened by
-    one frame on each side when scored, which covers most of the error.
-
-    Raises:
-        KeyError: a word that is not one of the 51 GRID words.
-    """
-    out = []
-    for word, start, end in words:
-        phones = GRID_WORDS[word.lower()]
-        step = (end - start) / len(phones)
-        out += [Phone(p, start + i * step, start + (i + 1) * step) for i, p in enumerate(phones)]
-    return out
-
-
-def decode_grid_name(stem: str) -> list[str]:
-    """The sentence a GRID file name spells: ``"bbaf2n"`` → bin blue at f two now."""
-    code = stem.removeprefix("grid_")
-    if len(code) != len(_GRID_SLOTS):
-        raise ValueError(f"{stem}: not a GRID sentence code")
-    return [slot[c] for slot, c in zip(_GRID_SLOTS, code, strict=True)]
+read_grid_align = grid.read_align
+grid_word_phones = grid.word_phones
+decode_grid_name = grid.decode_name
+GRID_WORDS = grid.WORDS
+HOLDOUT_EVERY = grid.HOLDOUT_EVERY
 
 
 def read_align_json(path: str | Path) -> list[Phone]:
