@@ -34,13 +34,15 @@ def fm():
 
 @pytest.fixture(scope="module")
 def source(fm) -> MeshSequence:
-    """jawOpen ramps 0 → 1 → 0.2, then mouthClose (and mouthPress) seal the lips at jaw 0.2."""
+    """jawOpen ramps 0 → 1 → 0.2, then mouthClose (and mouthPress) seal the lips at jaw 0.2;
+    the eyes blink in frames 40-49 (the eyelids move, separate eyeballs must not)."""
     names, T = fm.shape_names, 90
     c = np.zeros((T, len(names)), np.float32)
     c[:, names.index("jawOpen")] = np.r_[np.linspace(0, 1, 30), np.linspace(1, 0.2, 30),
                                          np.full(30, 0.2)]
     c[60:, names.index("mouthClose")] = 0.5
     c[75:, names.index("mouthPressLeft")] = c[75:, names.index("mouthPressRight")] = 1.0
+    c[40:50, names.index("eyeBlinkLeft")] = c[40:50, names.index("eyeBlinkRight")] = 1.0
     v = fm.template[None] + np.einsum("tk,kvc->tvc", c, fm.shapes)
     return MeshSequence(v, fm.faces, 30.0, fm.template, coefficients=c,
                         coefficient_names=names, meta={"source": "rig"})
@@ -128,7 +130,9 @@ def test_bars_on_other_topologies(fm, source, kind):
     outside the face region moves more than 0.5 mm, separate eyeballs do not move at all."""
     target, moved, far, eyes = _build(fm, kind)
     lm = _picked(fm, target, moved)
-    out = RT.retarget(source, target, lm)
+    plan = RT.plan_retarget(source.template, target, lm)
+    out = plan.apply(source)
+    assert np.array_equal(out.vertices, RT.retarget(source, target, lm).vertices)
     units = UNITS if moved else 1.0
     up = ROT[:, 1] if moved else np.array([0.0, 1.0, 0.0])
     assert out.num_vertices == target.num_vertices and np.array_equal(out.faces, target.faces)
@@ -143,7 +147,8 @@ def test_bars_on_other_topologies(fm, source, kind):
     move_mm = np.linalg.norm(out.vertices - out.template, axis=2).max(axis=0) / units * 1000
     if kind == "head":
         assert len(far) > 100 and move_mm[far].max() <= 0.5
-        assert (move_mm[eyes] == 0).all()  # rigid separate parts
+        assert len(eyes) and not np.isin(eyes, plan.active).any()  # rigid separate parts
+        assert (move_mm[eyes] == 0).all()
     rep = out.meta["retarget"]
     assert rep["method"] == "landmarks" and rep["landmarks"] == len(RT.LANDMARK_POINTS)
     assert rep["landmark_rms_rel"] < 0.01 and rep["closest_rms_rel"] < 0.01
