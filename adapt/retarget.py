@@ -23,6 +23,7 @@ Units: the source is in metres (the face model); the output is in the target's o
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Mapping
@@ -351,7 +352,7 @@ class _Registration:
     translation: np.ndarray   # (3,)
     aligned: np.ndarray       # (V, 3) similarity-aligned source template
     registered: np.ndarray    # (V, 3) after the non-rigid step
-    face_height: float        # forehead_top-chin distance of ``registered``
+    face_height: float        # forehead_top-chin distance of ``aligned`` (s × the source's)
     mirrored: bool
 
 
@@ -379,7 +380,9 @@ def _nonrigid(x0: np.ndarray, edges: np.ndarray, lm_src: np.ndarray, lm_dst: np.
         c = (d < MAX_PAIR * height).astype(np.float64)
         A = lam * DtD + LANDMARK_WEIGHT * StS + sp.diags(c)
         b = lam * (diff.T @ rest) + LANDMARK_WEIGHT * (sel.T @ lm_dst) + c[:, None] * p
-        solve = factorized((A + sp.identity(V) * 1e-9).tocsc())
+        # landmarks pin the membrane's null space (translation); the tiny ridge only guards
+        # against a target so far away that no pair is in reach and fewer landmarks than 3
+        solve = factorized((A + sp.identity(V) * 1e-12 * height ** 2).tocsc())
         x = np.stack([solve(b[:, j]) for j in range(3)], axis=1)
     return x
 
@@ -391,9 +394,10 @@ def _register(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
     src = np.array([LANDMARK_POINTS[n] for n in names])
     dst = target.vertices[[landmarks[n] for n in names]]
     x = template.astype(np.float64)
-    if np.linalg.matrix_rank(x[src] - x[src].mean(0), tol=1e-9) < 3:
-        raise InputError(target.path, "the landmarks given lie on a line or a plane of the "
-                                      "face model: add points off it (e.g. nose_tip, chin)")
+    sv = np.linalg.svd(x[src] - x[src].mean(0), compute_uv=False)
+    if len(src) < 3 or sv[1] < 1e-3 * sv[0]:  # a similarity needs points off one line
+        raise InputError(target.path, f"{len(src)} landmarks on one line of the face "
+                                      "model cannot fix the pose: add points off it")
     s, R, t, mirrored = _umeyama(x[src], dst)
     x0 = s * x @ R.T + t
     height = s * float(np.linalg.norm(x[LANDMARK_POINTS["forehead_top"]]
@@ -443,9 +447,10 @@ class RetargetReport:
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (floats rounded to 6 significant digits)."""
-        return {k: float(f"{v:.6g}") if isinstance(v, float) else v
-                for k, v in asdict(self).items()}
+        """JSON-ready dict (floats rounded to 6 significant digits; NaN, e.g. a closest-point
+        RMS without any pair in reach, becomes null so that the file stays strict JSON)."""
+        return {k: (float(f"{v:.6g}") if math.isfinite(v) else None) if isinstance(v, float)
+                else v for k, v in asdict(self).items()}
 
 
 def write_report(report: RetargetReport | Mapping[str, Any], path: str | os.PathLike[str],
@@ -612,9 +617,11 @@ def _identity_plan(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
                                       - x[LANDMARK_POINTS["chin"]]))
     rms = float(np.sqrt(((x0 - target.vertices) ** 2).sum(1).mean()))
     V = len(x)
-    report = RetargetReport(source, target.path, "identity", V, s, height, rms, rms / height,
-                            0.0, 0.0, 1.0, 1.0, 0,
-                            warnings=["the target looks mirrored"] if mirrored else [])
+    report = RetargetReport(
+        source=source, target=target.path, method="identity", landmarks=V, scale=s,
+        face_height=height, landmark_rms=rms, landmark_rms_rel=rms / height, closest_rms=0.0,
+        closest_rms_rel=0.0, target_coverage=1.0, face_coverage=1.0, rigid_components=0,
+        warnings=["the target fits best mirrored (left and right swapped)"] if mirrored else [])
     return RetargetPlan(target, sp.identity(V, format="csr"), np.arange(V), frames, report)
 
 
@@ -636,10 +643,12 @@ def _quality(reg: _Registration, emb: _Embedding, target: TargetMesh, surface: S
                     "landmark file (order, names)")
     if face_cov < WARN_FACE_COVERAGE:
         warn.append(f"only {face_cov:.0%} of the face model found the target surface")
-    return RetargetReport(source, target.path, "landmarks", len(landmarks), reg.scale, h,
-                          lm_rms, lm_rms / h, cp_rms, cp_rms / h,
-                          float(np.mean(emb.weight > 0)), face_cov, emb.rigid_components,
-                          warnings=warn)
+    return RetargetReport(
+        source=source, target=target.path, method="landmarks", landmarks=len(landmarks),
+        scale=reg.scale, face_height=h, landmark_rms=lm_rms, landmark_rms_rel=lm_rms / h,
+        closest_rms=cp_rms, closest_rms_rel=cp_rms / h,
+        target_coverage=float(np.mean(emb.weight > 0)), face_coverage=face_cov,
+        rigid_components=emb.rigid_components, warnings=warn)
 
 
 def _interp_matrix(emb: _Embedding, faces: np.ndarray, V: int) -> tuple[sp.csr_matrix,

@@ -285,6 +285,20 @@ def test_landmark_files(tmp_path, fm):
         RT.read_landmarks(tmp_path / "word.txt", target)
 
 
+def test_swapped_or_collinear_landmarks(fm, source):
+    """Left/right swapped picks are reported (the best fit is a mirror image); two points (on
+    one line) cannot fix a similarity."""
+    target, moved, _, _ = _build(fm, "head")
+    lm = _picked(fm, target, moved)
+    swap = {k: lm[k.replace("left", "@").replace("right", "left").replace("@", "right")]
+            for k in lm}
+    rep = RT.plan_retarget(source.template, target, swap).report
+    assert any("mirrored" in w for w in rep.warnings)
+    assert json.loads(json.dumps(rep.to_dict(), allow_nan=False))["method"] == "landmarks"
+    with pytest.raises(InputError, match="2 landmarks on one line"):
+        RT.plan_retarget(source.template, target, {k: lm[k] for k in ("nose_tip", "chin")})
+
+
 def test_source_must_be_on_the_face_model(fm, source):
     target, moved, _, _ = _build(fm, "scaled_rotated")
     other = MeshSequence(source.vertices[:, :100], np.zeros((0, 3), np.int32), 30.0,
