@@ -586,6 +586,8 @@ class RetargetPlan:
 
 
 def _check_source(seq: MeshSequence) -> None:
+    """InputError unless ``seq`` is on the default face model's topology (the landmark list
+    and the registration are defined on it)."""
     from ..reconstruction.face_model import build_face_model_arrays
 
     fm = build_face_model_arrays()
@@ -627,6 +629,7 @@ def _identity_plan(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
 
 def _quality(reg: _Registration, emb: _Embedding, target: TargetMesh, surface: SurfaceIndex,
              landmarks: Mapping[str, int], source: str) -> RetargetReport:
+    """The report of a landmark registration: residuals, coverage and warnings."""
     src = [LANDMARK_POINTS[n] for n in landmarks]
     res = reg.registered[src] - target.vertices[list(landmarks.values())]
     lm_rms = float(np.sqrt((res ** 2).sum(1).mean()))

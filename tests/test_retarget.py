@@ -201,6 +201,18 @@ def test_report_and_pc2_round_trip(tmp_path, fm, source):
     write_pc2(out, p, force=True)
 
 
+def test_files_end_to_end(tmp_path, fm, source):
+    """OBJ + landmarks JSON in, point cache out: the cache's vertex i is the file's ``v`` i."""
+    target, moved, _, _ = _build(fm, "head")
+    trimesh.Trimesh(target.vertices, target.faces, process=False).export(tmp_path / "head.obj")
+    (tmp_path / "lm.json").write_text(json.dumps(_picked(fm, target, moved)))
+    loaded = RT.load_target(tmp_path / "head.obj")
+    out = RT.retarget(source, loaded, RT.read_landmarks(tmp_path / "lm.json", loaded))
+    assert out.meta["target"] == str(tmp_path / "head.obj") and out.units == "target"
+    pts, _, _ = read_pc2(write_pc2(out, tmp_path / "head.pc2"))
+    assert np.allclose(pts[0], target.vertices, atol=1e-5 * UNITS)  # frame 0 = rest, same order
+
+
 # ------------------------------------------------------------------------------------ errors
 
 def _obj(path: Path, text: str) -> Path:
