@@ -189,13 +189,15 @@ def animate_batch(audio_dir: str | os.PathLike[str], style: StyleLike | Sequence
                   checkpoint: CheckpointLike | InferenceModel,
                   weights: Sequence[float] | None = None, alpha: float | None = None,
                   fps: float | None = None, device: str | torch.device = "auto",
-                  force: bool = False, progress: Progress | None = None) -> BatchResult:
+                  force: bool = False, progress: Progress | None = None,
+                  post: Callable[[MeshSequence], MeshSequence] | None = None) -> BatchResult:
     """Animate every audio file of ``audio_dir`` into ``out_dir/<stem>.<fmt>``.
 
     Per-file failures are collected in ``BatchResult.errors`` (the batch goes on); other files
     are listed in ``skipped``; two inputs with the same stem, or an existing output without
     ``force``, are errors for that input. ``mp4`` outputs get the input's audio. ``alpha``:
-    None = the checkpoint's.
+    None = the checkpoint's. ``post``: applied to each animation before it is written (e.g.
+    a :class:`~stylespeaker.adapt.retarget.RetargetPlan`'s ``apply``).
 
     Raises:
         ValueError: unknown ``fmt`` (a usage error).
@@ -216,6 +218,8 @@ def animate_batch(audio_dir: str | os.PathLike[str], style: StyleLike | Sequence
 
     def one(path: Path, target: Path) -> Path:
         seq = animate(path, styles, im, weights=weights, fps=fps, on_warning=lambda _w: None)
+        if post is not None:
+            seq = post(seq)
         return export(seq, target, f, audio=path, force=force, device=im.device)
 
     return run_batch(inputs, out, f, one, BatchResult(skipped=others, warnings=warnings), force,

@@ -11,6 +11,8 @@ One entry point, :func:`export`, picks the format from the output's suffix (or `
            weights animated per frame (:func:`write_glb`, written by this module's own code)
 ``csv``    ARKit blendshape weights per frame in Live Link Face's columns
            (:func:`write_livelink_csv`)
+``pc2``    a point cache: every frame's vertex positions of the mesh as exported (Blender and
+           Maya import it on a mesh with the same vertex order; :func:`~.pc2.write_pc2`)
 =========  ==================================================================================
 
 ``glb`` and ``csv`` need rig coefficients: the sequence's own (``seq.coefficients`` with
@@ -46,7 +48,7 @@ from ..reconstruction.mesh_sequence import MeshSequence
 
 log = logging.getLogger(__name__)
 
-FORMATS: tuple[str, ...] = ("npz", "npy", "mp4", "obj", "ply", "glb", "csv")
+FORMATS: tuple[str, ...] = ("npz", "npy", "mp4", "obj", "ply", "glb", "csv", "pc2")
 
 # The 52 ARKit blendshapes in Live Link Face's CSV column order (ARKit's camelCase spelling;
 # the CSV header capitalises the first letter).
@@ -561,6 +563,10 @@ def export(seq: MeshSequence, out: str | os.PathLike[str], fmt: str | None = Non
         seq.save(out, force=force)
     elif f == "npy":
         seq.to_faceformer_npy(out, force=force)
+    elif f == "pc2":
+        from .pc2 import write_pc2
+
+        write_pc2(seq, out, force=force)
     elif f in ("obj", "ply"):
         seq.export_frames(out, f, force=force)
     elif f == "glb":

@@ -720,7 +720,30 @@ def retarget(seq: MeshSequence, target: TargetMesh,
     return plan.apply(seq)
 
 
+#: export formats a retargeted sequence can be written to (glb's morph targets are the face
+#: model rig's; per-frame glb meshes of another topology are not written yet)
+TARGET_FORMATS = ("npz", "npy", "mp4", "obj", "ply", "pc2", "csv")
+
+
+def check_target_format(fmt: str, out: str | os.PathLike[str]) -> None:
+    """InputError if a retargeted animation cannot be written as ``fmt`` (e.g. ``glb``)."""
+    if fmt not in TARGET_FORMATS:
+        raise InputError(out, f"a retargeted animation cannot be written as {fmt} yet; use "
+                              f"{', '.join(TARGET_FORMATS)}")
+
+
+def plan_from_files(target: str | os.PathLike[str], template: np.ndarray,
+                    landmarks: str | os.PathLike[str] | None = None,
+                    source: str = "<sequence>") -> RetargetPlan:
+    """:func:`plan_retarget` for the CLI: the target mesh file and an optional ``--landmarks``
+    file (else the identity correspondence for the face model's own topology)."""
+    mesh = load_target(target)
+    lm = read_landmarks(landmarks, mesh) if landmarks is not None else None
+    return plan_retarget(template, mesh, lm, source=source)
+
+
 __all__ = [
+    "TARGET_FORMATS", "check_target_format", "plan_from_files",
     "FADE_BAND", "LANDMARK_POINTS", "MAX_TARGET_VERTICES", "MIN_LANDMARKS", "ON_SURFACE",
     "RetargetPlan", "RetargetReport", "SurfaceIndex", "TargetMesh", "load_target",
     "plan_retarget", "read_landmarks", "retarget", "write_report",

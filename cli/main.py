@@ -417,6 +417,79 @@ def extract_style_cmd(
         typer.echo(f"wrote {output} ({style.frames} reference frames)")
 
 
+def _parse_weights(weights: str | None, n: int) -> list[float] | None:
+    """``--weights 0.7,0.3`` → [0.7, 0.3] (one per ``--style``)."""
+    if weights is None:
+        return None
+    try:
+        w = [float(x) for x in weights.split(",")]
+    except ValueError:
+        raise InputError("--weights", f"not a comma-separated list of numbers: "
+                         f"{weights!r}") from None
+    if len(w) != n:
+        raise InputError("--weights", f"{len(w)} weights for {n} styles")
+    return w
+
+
+TargetOpt = Annotated[Path | None, typer.Option(
+    "--target", help="Animate this head mesh (obj, ply, glb) instead of the face model.")]
+LandmarksOpt = Annotated[Path | None, typer.Option(
+    "--landmarks", help="The target's vertex index of each named face point (docs/retarget.md); "
+                        "needed unless the target has the face model's topology.")]
+
+
+def _retarget_setup(target: Path, landmarks: Path | None, style: Path, fmt: str, output: Path,
+                    report: Path, force: bool) -> Any:
+    """``--target``: check the format and ``report`` (retarget.json) before any work, then
+    register the style's neutral face onto the head once; returns the RetargetPlan (its
+    report is written by :func:`_write_retarget_report` once the animation is written)."""
+    from stylespeaker.adapt.retarget import check_target_format, plan_from_files
+    from stylespeaker.adapt.style_file import load_style
+    from stylespeaker.common.fileio import check_output
+
+    check_target_format(fmt, output)
+    check_output(report, force)
+    return plan_from_files(target, load_style(style).template, landmarks, source=str(target))
+
+
+def _write_retarget_report(plan: Any, report: Path, force: bool, quiet: bool) -> None:
+    from stylespeaker.adapt.retarget import write_report
+
+    write_report(plan.report, report, force=force)
+    if not quiet:
+        typer.echo(f"wrote {report}")
+        for w in plan.report.warnings:
+            typer.echo(f"warning: {w}", err=True)
+
+
+def _animate_batch(batch: Path, style: list[Path], output: Path, fmt: str | None,
+                   w: list[float] | None, alpha: float | None, fps: float | None,
+                   target: Path | None, landmarks: Path | None, ckpt: Path, dev: Any,
+                   quiet: bool, force: bool) -> None:
+    """``animate --batch``: every audio file of a folder (optionally onto ``--target``)."""
+    from stylespeaker.adapt.animate import animate_batch
+    from stylespeaker.adapt.exports import FORMATS
+    from stylespeaker.adapt.extract import load_model
+
+    if fmt is None:
+        raise typer.BadParameter("--batch needs --format", param_hint="--format")
+    if fmt.lower() not in FORMATS:
+        raise typer.BadParameter(f"unknown format {fmt!r}", param_hint="--format")
+    report = output / "retarget.json"
+    plan = None if target is None else _retarget_setup(target, landmarks, style[0], fmt.lower(),
+                                                       output, report, force)
+    im = load_model(ckpt, dev, alpha=alpha)
+    with _progress(quiet, "animating") as cb:
+        result = animate_batch(batch, style, output, fmt, im, weights=w, fps=fps, force=force,
+                               progress=_stage_progress(cb),
+                               post=None if plan is None else plan.apply)
+    if plan is not None and result.written:
+        _write_retarget_report(plan, report, force, quiet)
+    if not quiet:
+        typer.echo(f"wrote {len(result.written)} animations into {output}")
+    _report_batch(result)
+
+
 @app.command(epilog="Examples:\n\n  stylespeaker animate speech.wav --style me.json -o out.mp4"
              "\n\n  stylespeaker animate speech.mp3 --style a.json --style b.json --weights "
              "0.7,0.3 -o out.glb\n\n  stylespeaker animate --batch speech/ --style me.json -o "
@@ -429,7 +502,7 @@ def animate(
                                                      "mix).")] = None,
     output: Annotated[Path | None, typer.Option("-o", "--output", help="Output file (or "
                                                 "folder with --batch).")] = None,
-    fmt: Annotated[str | None, typer.Option("--format", help="npz|npy|mp4|obj|ply|glb|csv "
+    fmt: Annotated[str | None, typer.Option("--format", help="npz|npy|mp4|obj|ply|glb|csv|pc2 "
                                             "(default: from the suffix).")] = None,
     weights: Annotated[str | None, typer.Option("--weights", help="Mixing weights, e.g. "
                                                 "0.7,0.3.")] = None,
@@ -439,15 +512,17 @@ def animate(
                                               "the model's).")] = None,
     batch: Annotated[Path | None, typer.Option("--batch", help="A folder of audio "
                                                "files.")] = None,
+    target: TargetOpt = None,
+    landmarks: LandmarksOpt = None,
     checkpoint: CheckpointOpt = None,
     device: Device = "auto",
     quiet: Quiet = False,
     force: Force = False,
 ) -> None:
-    """Animate any speech in a style: the speaker's own neutral face plus predicted motion."""
+    """Animate any speech in a style: the speaker's own neutral face plus predicted motion
+    (or, with --target, the user's own head mesh; a retarget.json report goes beside OUT)."""
     from stylespeaker.adapt.animate import animate as run_animate
-    from stylespeaker.adapt.animate import animate_batch
-    from stylespeaker.adapt.exports import FORMATS, export, resolve_format
+    from stylespeaker.adapt.exports import export, resolve_format
     from stylespeaker.adapt.extract import load_model
     from stylespeaker.common.fileio import check_output
 
@@ -457,49 +532,95 @@ def animate(
         raise InputError("-o", "give the output with -o OUT")
     if fps is not None:
         check_fps(fps)
-    w = None
-    if weights is not None:
-        try:
-            w = [float(x) for x in weights.split(",")]
-        except ValueError:
-            raise InputError("--weights", f"not a comma-separated list of numbers: "
-                             f"{weights!r}") from None
-        if len(w) != len(style):
-            raise InputError("--weights", f"{len(w)} weights for {len(style)} styles")
+    w = _parse_weights(weights, len(style))
     if alpha is not None:
         check_alpha(alpha)
+    if landmarks is not None and target is None:
+        raise InputError("--landmarks", "only with --target HEAD")
     ckpt = checkpoint_or_default(checkpoint)
     dev = resolve_device(device)
     if batch is not None:
         if audio is not None:
             raise InputError(batch, "give either --batch FOLDER or one audio file, not both")
-        if fmt is None:
-            raise typer.BadParameter("--batch needs --format", param_hint="--format")
-        if fmt.lower() not in FORMATS:
-            raise typer.BadParameter(f"unknown format {fmt!r}", param_hint="--format")
-        im = load_model(ckpt, dev, alpha=alpha)
-        with _progress(quiet, "animating") as cb:
-            result = animate_batch(batch, list(style), output, fmt, im, weights=w, fps=fps,
-                                   force=force, progress=_stage_progress(cb))
-        if not quiet:
-            typer.echo(f"wrote {len(result.written)} animations into {output}")
-        _report_batch(result)
+        _animate_batch(batch, list(style), output, fmt, w, alpha, fps, target, landmarks, ckpt,
+                       dev, quiet, force)
         return
     if audio is None:
         raise InputError("AUDIO", "give an audio file (or --batch FOLDER)")
     try:
-        resolve_format(output, fmt)
+        f = resolve_format(output, fmt)
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--format") from None
     check_output(output, force)
+    report = output.parent / "retarget.json"
+    plan = None if target is None else _retarget_setup(target, landmarks, style[0], f, output,
+                                                       report, force)
     im = load_model(ckpt, dev, alpha=alpha)
     with _progress(quiet, "animating") as cb:
         seq = run_animate(audio, list(style), im, weights=w, fps=fps,
                           progress=_stage_progress(cb),
                           on_warning=lambda m: typer.echo(f"warning: {m}", err=True))
+    if plan is not None:
+        seq = plan.apply(seq)
     export(seq, output, fmt, audio=audio, force=force, device=im.device)
+    if plan is not None:
+        _write_retarget_report(plan, report, force, quiet)
     if not quiet:
         typer.echo(f"wrote {output}: {seq.num_frames} frames at {seq.fps:g} fps")
+
+
+@app.command(epilog="Examples:\n\n  stylespeaker retarget anim.npz --target head.obj "
+             "--landmarks head_points.json -o head.pc2\n\n  stylespeaker retarget anim.npz "
+             "--target head.glb --landmarks head_points.txt -o head.mp4 --audio speech.wav")
+@cli_errors
+def retarget(
+    meshseq: Annotated[Path, typer.Argument(help="A MeshSequence .npz on the face model "
+                                            "(from animate or reconstruct).")],
+    target: Annotated[Path, typer.Option("--target", help="The head mesh to animate (obj, "
+                                         "ply, glb).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="npz | pc2 | mp4 | npy | csv, "
+                                         "or an obj/ply frame folder; retarget.json goes "
+                                         "beside it.")],
+    landmarks: LandmarksOpt = None,
+    fmt: Annotated[str | None, typer.Option("--format", help="Output format (default: from "
+                                            "the suffix).")] = None,
+    audio: Annotated[Path | None, typer.Option("--audio", help="Audio to mux into an "
+                                               "mp4.")] = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Move the user's own head mesh with an animation: every frame has the target's own
+    vertices and faces; only the face region moves, fading out to the rest of the head."""
+    from stylespeaker.adapt.exports import export, resolve_format
+    from stylespeaker.adapt.retarget import (
+        check_target_format,
+        load_target,
+        plan_retarget,
+        read_landmarks,
+    )
+    from stylespeaker.common.fileio import check_output
+    from stylespeaker.reconstruction.mesh_sequence import load_mesh_sequence
+
+    try:
+        f = resolve_format(output, fmt)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint="--format") from None
+    check_target_format(f, output)
+    report = output.parent / "retarget.json"
+    for p in (output, report):
+        check_output(p, force)
+    if audio is not None and not audio.is_file():
+        raise InputError(audio, "file not found")
+    seq = load_mesh_sequence(meshseq)
+    mesh = load_target(target)
+    lm = read_landmarks(landmarks, mesh) if landmarks is not None else None
+    plan = plan_retarget(seq.template, mesh, lm, source=str(meshseq))
+    out = plan.apply(seq)
+    export(out, output, f, audio=audio, force=force, device=resolve_device(device))
+    _write_retarget_report(plan, report, force, quiet)
+    if not quiet:
+        typer.echo(f"wrote {output}: {out.num_frames} frames of {out.num_vertices} vertices")
 
 
 @app.command(epilog="Examples:\n\n  stylespeaker inspect me.json\n\n  stylespeaker inspect "

@@ -317,3 +317,80 @@ def test_source_must_be_on_the_face_model(fm, source):
                          source.template[:100])
     with pytest.raises(InputError, match="face model's topology"):
         RT.retarget(other, target, _picked(fm, target, moved))
+
+
+# --------------------------------------------------------------------------------------- CLI
+
+
+def _cli_files(tmp_path: Path, fm, source) -> tuple[Path, Path, Path]:
+    target, moved, _, _ = _build(fm, "head")
+    head = tmp_path / "head.obj"
+    trimesh.Trimesh(target.vertices, target.faces, process=False).export(head)
+    lm = tmp_path / "lm.json"
+    lm.write_text(json.dumps(_picked(fm, target, moved)))
+    seq = tmp_path / "anim.npz"
+    source.save(seq)
+    return seq, head, lm
+
+
+def test_cli_retarget(tmp_path, fm, source, device):
+    from typer.testing import CliRunner
+
+    from stylespeaker.cli.main import app
+
+    seq, head, lm = _cli_files(tmp_path, fm, source)
+    run = CliRunner()
+    out = tmp_path / "out" / "head.pc2"
+    out.parent.mkdir()
+    r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "--landmarks", str(lm),
+                         "-o", str(out), "--device", device])
+    assert r.exit_code == 0, r.output
+    pts, _, _ = read_pc2(out)
+    assert pts.shape == (source.num_frames, len(RT.load_target(head).vertices), 3)
+    rep = json.loads((out.parent / "retarget.json").read_text())
+    assert rep["warnings"] == [] and 0 < rep["target_coverage"] <= 1
+    npz = tmp_path / "out" / "head.npz"     # the report exists now: --force needed
+    r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "--landmarks", str(lm),
+                         "-o", str(npz)])
+    assert r.exit_code == 1 and "retarget.json" in r.stderr and not npz.exists()
+    for bad, msg in ((["-o", str(tmp_path / "x.glb")], "cannot be written as glb"),
+                     (["-o", str(tmp_path / "y.npz"), "--landmarks", str(seq)], "anim.npz")):
+        args = ["retarget", str(seq), "--target", str(head), *bad]
+        if "--landmarks" not in bad:
+            args += ["--landmarks", str(lm)]
+        r = run.invoke(app, args)
+        assert r.exit_code == 1 and r.stderr.startswith("error: "), r.output
+        assert msg in r.stderr and "Traceback" not in r.output
+    r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "-o",
+                         str(tmp_path / "z.npz")])                 # no landmarks: named
+    assert r.exit_code == 1 and "--landmarks" in r.stderr
+
+
+def test_cli_animate_onto_target(tmp_path, fm, source, tiny_run, device):
+    """``animate --target``: the speech animated on the user's head, every frame with the
+    target's own vertices and faces, and the report beside the output."""
+    import soundfile as sf
+    from typer.testing import CliRunner
+
+    from stylespeaker.adapt.extract import extract_style
+    from stylespeaker.cli.main import app
+    from stylespeaker.reconstruction.mesh_sequence import load_mesh_sequence
+
+    _, head, lm = _cli_files(tmp_path, fm, source)
+    style = extract_style([source], tiny_run / "best", device=device).save(tmp_path / "s.json")
+    t = np.arange(8000) / 16000
+    sf.write(tmp_path / "a.wav", (0.3 * np.sin(2 * np.pi * 180 * t)).astype(np.float32), 16000)
+    out = tmp_path / "o" / "anim.npz"
+    out.parent.mkdir()
+    common = ["--style", str(style), "--checkpoint", str(tiny_run / "best"), "--device", device,
+              "--target", str(head)]
+    r = CliRunner().invoke(app, ["animate", str(tmp_path / "a.wav"), "-o", str(out), *common,
+                                 "--landmarks", str(lm), "-q"])
+    assert r.exit_code == 0, r.output
+    seq, mesh = load_mesh_sequence(out), RT.load_target(head)
+    assert seq.num_frames == 15 and seq.vertices.shape[1:] == mesh.vertices.shape
+    np.testing.assert_array_equal(seq.faces, mesh.faces)
+    assert (out.parent / "retarget.json").is_file()
+    r = CliRunner().invoke(app, ["animate", str(tmp_path / "a.wav"), "-o",
+                                 str(tmp_path / "x.glb"), *common, "--landmarks", str(lm)])
+    assert r.exit_code == 1 and "cannot be written as glb" in r.stderr
