@@ -34,7 +34,7 @@ import math
 import os
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Union
+from typing import Any, Union
 
 import numpy as np
 import torch
@@ -190,14 +190,17 @@ def animate_batch(audio_dir: str | os.PathLike[str], style: StyleLike | Sequence
                   weights: Sequence[float] | None = None, alpha: float | None = None,
                   fps: float | None = None, device: str | torch.device = "auto",
                   force: bool = False, progress: Progress | None = None,
-                  post: Callable[[MeshSequence], MeshSequence] | None = None) -> BatchResult:
+                  post: Callable[[MeshSequence], MeshSequence] | None = None,
+                  face_model: Any = None) -> BatchResult:
     """Animate every audio file of ``audio_dir`` into ``out_dir/<stem>.<fmt>``.
 
     Per-file failures are collected in ``BatchResult.errors`` (the batch goes on); other files
     are listed in ``skipped``; two inputs with the same stem, or an existing output without
     ``force``, are errors for that input. ``mp4`` outputs get the input's audio. ``alpha``:
     None = the checkpoint's. ``post``: applied to each animation before it is written (e.g.
-    a :class:`~stylespeaker.adapt.retarget.RetargetPlan`'s ``apply``).
+    a :class:`~stylespeaker.adapt.retarget.RetargetPlan`'s ``apply``); ``face_model``: the
+    rig the glb/csv exports use (default the face model's; a retargeted head's own with
+    ``RetargetPlan.rig_on_target``).
 
     Raises:
         ValueError: unknown ``fmt`` (a usage error).
@@ -220,7 +223,8 @@ def animate_batch(audio_dir: str | os.PathLike[str], style: StyleLike | Sequence
         seq = animate(path, styles, im, weights=weights, fps=fps, on_warning=lambda _w: None)
         if post is not None:
             seq = post(seq)
-        return export(seq, target, f, audio=path, force=force, device=im.device)
+        return export(seq, target, f, audio=path, force=force, device=im.device,
+                      face_model=face_model)
 
     return run_batch(inputs, out, f, one, BatchResult(skipped=others, warnings=warnings), force,
                      progress, "files")

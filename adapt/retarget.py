@@ -528,6 +528,21 @@ def _embed(reg: _Registration, faces: np.ndarray, target: TargetMesh) -> _Embedd
 
 # --------------------------------------------------------------------------------- transfer
 
+@dataclass(frozen=True)
+class TargetRig:
+    """The face model's rig on a target mesh (:meth:`RetargetPlan.rig_on_target`): what the
+    glb/csv exports take as ``face_model`` for a retargeted sequence.
+
+    Attributes:
+        shape_names: the rig's K shape names. shapes: float32 (K, N, 3) target displacements.
+        shape_bounds: (K, 2) the rig's weight bounds (None = [0, 1]).
+    """
+
+    shape_names: tuple[str, ...]
+    shapes: np.ndarray
+    shape_bounds: np.ndarray | None
+
+
 @dataclass
 class RetargetPlan:
     """Everything needed to move the target with any sequence on the face model's topology.
@@ -561,6 +576,23 @@ class RetargetPlan:
                            motion.astype(np.float32, copy=False), optimize=True)
         out = self.interp @ turned.reshape(V, T * 3)  # (N_active, 3T): one sparse product
         return np.asarray(out, dtype=np.float32).reshape(-1, T, 3)
+
+    def rig_on_target(self, face_model: Any = None) -> TargetRig:
+        """The face model's rig moved onto the target: each shape's displacements (K, V, 3)
+        through the same transfer as the motion → (K, N, 3) on the target's vertices (zero
+        where the target does not move). The transfer is linear, so animating these shapes
+        with a sequence's rig weights gives the retargeted motion of the rig's motion: what a
+        ``.glb`` of the retargeted head carries as morph targets."""
+        if face_model is None:
+            from ..reconstruction.face_model import build_face_model_arrays
+
+            face_model = build_face_model_arrays()
+        shapes = np.asarray(face_model.shapes, dtype=np.float32)
+        full = np.zeros((shapes.shape[0], self.target.num_vertices, 3), np.float32)
+        full[:, self.active] = self.displacements(shapes).transpose(1, 0, 2)
+        bounds = getattr(face_model, "shape_bounds", None)
+        return TargetRig(tuple(face_model.shape_names), full,
+                         None if bounds is None else np.asarray(bounds, np.float32))
 
     def apply(self, seq: MeshSequence, chunk: int = APPLY_CHUNK) -> MeshSequence:
         """The sequence on the target: template = the target's vertices (float32), same fps;
@@ -720,9 +752,9 @@ def retarget(seq: MeshSequence, target: TargetMesh,
     return plan.apply(seq)
 
 
-#: export formats a retargeted sequence can be written to (glb's morph targets are the face
-#: model rig's; per-frame glb meshes of another topology are not written yet)
-TARGET_FORMATS = ("npz", "npy", "mp4", "obj", "ply", "pc2", "csv")
+#: export formats a retargeted sequence can be written to (glb: the rig moved onto the target
+#: as morph targets, animated with the source's rig weights)
+TARGET_FORMATS = ("npz", "npy", "mp4", "obj", "ply", "pc2", "csv", "glb")
 
 
 def check_target_format(fmt: str, out: str | os.PathLike[str]) -> None:
@@ -730,6 +762,18 @@ def check_target_format(fmt: str, out: str | os.PathLike[str]) -> None:
     if fmt not in TARGET_FORMATS:
         raise InputError(out, f"a retargeted animation cannot be written as {fmt} yet; use "
                               f"{', '.join(TARGET_FORMATS)}")
+
+
+def with_rig_weights(seq: MeshSequence, face_model: Any = None) -> MeshSequence:
+    """``seq`` (face model topology) with its rig weights: its own, else fitted (bounded least
+    squares, ``exports.rig_coefficients``) — so that the retargeted sequence can be written as
+    a glb with morph targets or an ARKit csv, which need the weights."""
+    if seq.coefficients is not None and seq.coefficient_names is not None:
+        return seq
+    from .exports import rig_coefficients
+
+    fit = rig_coefficients(seq, face_model, require_rig_topology=True)
+    return seq.replace(coefficients=fit.coefficients, coefficient_names=fit.names)
 
 
 def plan_from_files(target: str | os.PathLike[str], template: np.ndarray,
@@ -743,7 +787,8 @@ def plan_from_files(target: str | os.PathLike[str], template: np.ndarray,
 
 
 __all__ = [
-    "TARGET_FORMATS", "check_target_format", "plan_from_files",
+    "TARGET_FORMATS", "TargetRig", "check_target_format",
+    "plan_from_files", "with_rig_weights",
     "FADE_BAND", "LANDMARK_POINTS", "MAX_TARGET_VERTICES", "MIN_LANDMARKS", "ON_SURFACE",
     "RetargetPlan", "RetargetReport", "SurfaceIndex", "TargetMesh", "load_target",
     "plan_retarget", "read_landmarks", "retarget", "write_report",

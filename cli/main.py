@@ -452,6 +452,22 @@ def _retarget_setup(target: Path, landmarks: Path | None, style: Path, fmt: str,
     return plan_from_files(target, load_style(style).template, landmarks, source=str(target))
 
 
+def _onto(plan: Any, fmt: str) -> Any:
+    """The sequence → the target head (with rig weights first where glb/csv need them)."""
+    if plan is None:
+        return None
+    from stylespeaker.adapt.retarget import with_rig_weights
+
+    if fmt.lower() in ("glb", "csv"):
+        return lambda seq: plan.apply(with_rig_weights(seq))
+    return plan.apply
+
+
+def _target_rig(plan: Any, fmt: str) -> Any:
+    """The rig on the target head for the glb/csv exports (None otherwise)."""
+    return plan.rig_on_target() if plan is not None and fmt.lower() in ("glb", "csv") else None
+
+
 def _write_retarget_report(plan: Any, report: Path, force: bool, quiet: bool) -> None:
     from stylespeaker.adapt.retarget import write_report
 
@@ -481,8 +497,8 @@ def _animate_batch(batch: Path, style: list[Path], output: Path, fmt: str | None
     im = load_model(ckpt, dev, alpha=alpha)
     with _progress(quiet, "animating") as cb:
         result = animate_batch(batch, style, output, fmt, im, weights=w, fps=fps, force=force,
-                               progress=_stage_progress(cb),
-                               post=None if plan is None else plan.apply)
+                               progress=_stage_progress(cb), post=_onto(plan, fmt),
+                               face_model=_target_rig(plan, fmt))
     if plan is not None and result.written:
         _write_retarget_report(plan, report, force, quiet)
     if not quiet:
@@ -561,8 +577,9 @@ def animate(
                           progress=_stage_progress(cb),
                           on_warning=lambda m: typer.echo(f"warning: {m}", err=True))
     if plan is not None:
-        seq = plan.apply(seq)
-    export(seq, output, fmt, audio=audio, force=force, device=im.device)
+        seq = _onto(plan, f)(seq)
+    export(seq, output, fmt, audio=audio, force=force, device=im.device,
+           face_model=_target_rig(plan, f))
     if plan is not None:
         _write_retarget_report(plan, report, force, quiet)
     if not quiet:
@@ -616,8 +633,9 @@ def retarget(
     mesh = load_target(target)
     lm = read_landmarks(landmarks, mesh) if landmarks is not None else None
     plan = plan_retarget(seq.template, mesh, lm, source=str(meshseq))
-    out = plan.apply(seq)
-    export(out, output, f, audio=audio, force=force, device=resolve_device(device))
+    out = _onto(plan, f)(seq)
+    export(out, output, f, audio=audio, force=force, device=resolve_device(device),
+           face_model=_target_rig(plan, f))
     _write_retarget_report(plan, report, force, quiet)
     if not quiet:
         typer.echo(f"wrote {output}: {out.num_frames} frames of {out.num_vertices} vertices")

@@ -353,14 +353,24 @@ def test_cli_retarget(tmp_path, fm, source, device):
     r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "--landmarks", str(lm),
                          "-o", str(npz)])
     assert r.exit_code == 1 and "retarget.json" in r.stderr and not npz.exists()
-    for bad, msg in ((["-o", str(tmp_path / "x.glb")], "cannot be written as glb"),
+    glb = tmp_path / "g" / "head.glb"      # the rig moved onto the head as morph targets
+    glb.parent.mkdir()
+    r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "--landmarks", str(lm),
+                         "-o", str(glb)])
+    assert r.exit_code == 0, r.output
+    gltf = _glb_json(glb)
+    prim = gltf["meshes"][0]["primitives"][0]
+    n = len(RT.load_target(head).vertices)
+    assert gltf["accessors"][prim["attributes"]["POSITION"]]["count"] == n
+    assert len(prim["targets"]) == len(fm.shape_names)
+    for bad, msg in ((["-o", str(tmp_path / "x.mp3")], "unknown format"),
                      (["-o", str(tmp_path / "y.npz"), "--landmarks", str(seq)], "anim.npz")):
         args = ["retarget", str(seq), "--target", str(head), *bad]
         if "--landmarks" not in bad:
             args += ["--landmarks", str(lm)]
         r = run.invoke(app, args)
-        assert r.exit_code == 1 and r.stderr.startswith("error: "), r.output
-        assert msg in r.stderr and "Traceback" not in r.output
+        assert r.exit_code in (1, 2) and msg in r.output, r.output
+        assert "Traceback" not in r.output
     r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "-o",
                          str(tmp_path / "z.npz")])                 # no landmarks: named
     assert r.exit_code == 1 and "--landmarks" in r.stderr
@@ -391,6 +401,38 @@ def test_cli_animate_onto_target(tmp_path, fm, source, tiny_run, device):
     assert seq.num_frames == 15 and seq.vertices.shape[1:] == mesh.vertices.shape
     np.testing.assert_array_equal(seq.faces, mesh.faces)
     assert (out.parent / "retarget.json").is_file()
-    r = CliRunner().invoke(app, ["animate", str(tmp_path / "a.wav"), "-o",
-                                 str(tmp_path / "x.glb"), *common, "--landmarks", str(lm)])
-    assert r.exit_code == 1 and "cannot be written as glb" in r.stderr
+    glb = tmp_path / "g" / "anim.glb"
+    glb.parent.mkdir()
+    r = CliRunner().invoke(app, ["animate", str(tmp_path / "a.wav"), "-o", str(glb), *common,
+                                 "--landmarks", str(lm), "-q"])
+    assert r.exit_code == 0, r.output
+    anim = _glb_json(glb)["animations"][0]
+    assert anim["channels"][0]["target"]["path"] == "weights"
+
+
+def _glb_json(path: Path) -> dict:
+    """The JSON chunk of a .glb (glTF 2.0 binary)."""
+    import struct
+
+    raw = path.read_bytes()
+    assert raw[:4] == b"glTF"
+    n, kind = struct.unpack_from("<II", raw, 12)
+    assert kind == 0x4E4F534A
+    return json.loads(raw[20:20 + n])
+
+
+@pytest.mark.parametrize("kind", ["scaled_rotated", "head"])
+def test_rig_on_target_plays_back_the_retargeted_motion(fm, source, kind):
+    """The rig moved onto the head, animated with the source's rig weights (what the glb
+    carries), gives the retargeted vertices: the transfer is linear."""
+    target, moved, _, _ = _build(fm, kind)
+    plan = RT.plan_retarget(source.template, target, _picked(fm, target, moved))
+    rig = plan.rig_on_target()
+    assert rig.shapes.shape == (len(fm.shape_names), len(target.vertices), 3)
+    out = plan.apply(source)
+    played = out.template[None] + np.einsum("tk,kvc->tvc", source.coefficients, rig.shapes)
+    scale = np.ptp(target.vertices, axis=0).max()
+    assert np.abs(played - out.vertices).max() < 1e-5 * scale
+    assert np.abs(rig.shapes).max() > 1e-3 * scale          # the shapes really move the face
+    seq = RT.with_rig_weights(source.replace(coefficients=None, coefficient_names=None))
+    assert seq.coefficients.shape == (source.num_frames, len(fm.shape_names))
