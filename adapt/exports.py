@@ -12,7 +12,7 @@ One entry point, :func:`export`, picks the format from the output's suffix (or `
 ``csv``    ARKit blendshape weights per frame in Live Link Face's columns
            (:func:`write_livelink_csv`)
 ``pc2``    a point cache: every frame's vertex positions of the mesh as exported (Blender and
-           Maya import it on a mesh with the same vertex order; :func:`~.pc2.write_pc2`)
+           3ds Max apply it to a mesh with the same vertex order; :func:`~.pc2.write_pc2`)
 =========  ==================================================================================
 
 ``glb`` and ``csv`` need rig coefficients: the sequence's own (``seq.coefficients`` with

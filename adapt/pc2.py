@@ -1,5 +1,6 @@
-"""PC2 point caches: per-frame vertex positions that Blender (Mesh Cache modifier) and Maya
-(Geometry Cache) import natively onto a mesh with the same vertex order.
+"""PC2 point caches: per-frame vertex positions that Blender (Mesh Cache modifier) and 3ds Max
+(Point Cache modifier) apply natively onto a mesh with the same vertex order (Maya reads
+.pc2 through plug-ins; its own cache format is .mcx/.mcc).
 
 Layout (little endian): a 32-byte header — ``b"POINTCACHE2\\0"`` (12 bytes), int32 version 1,
 int32 numPoints, float32 startFrame, float32 sampleRate, int32 numSamples — then float32
@@ -34,7 +35,7 @@ def write_pc2(seq: MeshSequence, path: str | os.PathLike[str], force: bool = Fal
         start_frame: the cache's first frame number.
 
     The sample rate field is the *frame step* between samples (1.0 = one sample per frame, as
-    Blender and Maya read it), not frames per second: the cache plays at the scene's rate, so
+    Blender reads it), not frames per second: the cache plays at the scene's rate, so
     set the scene to ``seq.fps``.
 
     Raises:

@@ -399,6 +399,9 @@ def _register(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
         raise InputError(target.path, f"{len(src)} landmarks on one line of the face "
                                       "model cannot fix the pose: add points off it")
     s, R, t, mirrored = _umeyama(x[src], dst)
+    if not (math.isfinite(s) and s > 1e-9 * float(np.ptp(target.vertices, axis=0).max())):
+        raise InputError(target.path, "the landmarks span no area on the target (all at one "
+                                      "point?): check the --landmarks file")
     x0 = s * x @ R.T + t
     height = s * float(np.linalg.norm(x[LANDMARK_POINTS["forehead_top"]]
                                       - x[LANDMARK_POINTS["chin"]]))
@@ -617,16 +620,31 @@ class RetargetPlan:
                             coefficient_names=seq.coefficient_names, meta=meta)
 
 
+def _check_inputs(template: np.ndarray, V: int, target: TargetMesh, source: str) -> None:
+    """InputError for a source template off the face model's topology (the landmark list
+    and the registration are defined on it) or a target that spans no volume."""
+    if template.shape != (V, 3):
+        raise InputError(source, f"retarget needs the default face model's {V} vertices, the "
+                                 f"source has {template.shape[0]} (another face model?)")
+    extent = np.ptp(target.vertices, axis=0)
+    if not (np.isfinite(extent).all() and np.sort(extent)[-2] > 0):
+        raise InputError(target.path, "the target mesh spans no area (all its vertices on "
+                                      "one point or line)")
+
+
 def _check_source(seq: MeshSequence) -> None:
     """InputError unless ``seq`` is on the default face model's topology (the landmark list
     and the registration are defined on it)."""
     from ..reconstruction.face_model import build_face_model_arrays
 
     fm = build_face_model_arrays()
+    where = seq.meta.get("source", "<sequence>")
     if seq.num_vertices != len(fm.template) or not np.array_equal(seq.faces, fm.faces):
-        raise InputError(seq.meta.get("source", "<sequence>"),
-                         f"retarget needs a sequence on the face model's topology "
-                         f"({len(fm.template)} vertices), got {seq.num_vertices}")
+        raise InputError(where, f"retarget needs a sequence on the face model's topology "
+                                f"({len(fm.template)} vertices), got {seq.num_vertices}")
+    if seq.units != "m":   # the transfer maps metres to the target's units
+        raise InputError(where, f"retarget needs a sequence in metres, got units "
+                                f"{seq.units!r} (an already retargeted sequence?)")
 
 
 def _same_topology(target: TargetMesh, faces: np.ndarray, V: int) -> bool:
@@ -718,6 +736,7 @@ def plan_retarget(template: np.ndarray, target: TargetMesh,
 
     t0 = time.perf_counter()
     faces = build_face_model_arrays().faces.astype(np.int64)
+    _check_inputs(template, len(build_face_model_arrays().template), target, source)
     if landmarks is None:
         if not _same_topology(target, faces, len(template)):
             raise InputError(target.path, "automatic correspondence is not available yet for a "

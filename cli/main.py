@@ -449,7 +449,7 @@ def _retarget_setup(target: Path, landmarks: Path | None, style: Path, fmt: str,
 
     check_target_format(fmt, output)
     check_output(report, force)
-    return plan_from_files(target, load_style(style).template, landmarks, source=str(target))
+    return plan_from_files(target, load_style(style).template, landmarks, source=str(style))
 
 
 def _onto(plan: Any, fmt: str) -> Any:

@@ -311,6 +311,21 @@ def test_swapped_or_collinear_landmarks(fm, source):
         RT.plan_retarget(source.template, target, {k: lm[k] for k in ("nose_tip", "chin")})
 
 
+def test_degenerate_targets_and_sources(fm, source):
+    """A collapsed target, collapsed landmarks, a source in other units: one-line errors."""
+    flat = RT.TargetMesh(np.zeros_like(fm.template, dtype=np.float64), fm.faces, "flat.obj")
+    with pytest.raises(InputError, match="spans no area"):
+        RT.plan_retarget(source.template, flat)
+    target, moved, _, _ = _build(fm, "remeshed")
+    one = dict.fromkeys(RT.LANDMARK_POINTS, 0)
+    with pytest.raises(InputError, match="landmarks span no area"):
+        RT.plan_retarget(source.template, target, one)
+    with pytest.raises(InputError, match="metres"):
+        RT.retarget(source.replace(units="cm"), target, _picked(fm, target, moved))
+    with pytest.raises(InputError, match="face model's 468 vertices"):
+        RT.plan_retarget(source.template[:100], target, _picked(fm, target, moved))
+
+
 def test_source_must_be_on_the_face_model(fm, source):
     target, moved, _, _ = _build(fm, "scaled_rotated")
     other = MeshSequence(source.vertices[:, :100], np.zeros((0, 3), np.int32), 30.0,
@@ -408,6 +423,14 @@ def test_cli_animate_onto_target(tmp_path, fm, source, tiny_run, device):
     assert r.exit_code == 0, r.output
     anim = _glb_json(glb)["animations"][0]
     assert anim["channels"][0]["target"]["path"] == "weights"
+    csv = tmp_path / "c" / "anim.csv"      # ARKit weights fitted on the source first
+    csv.parent.mkdir()
+    r = CliRunner().invoke(app, ["animate", str(tmp_path / "a.wav"), "-o", str(csv), *common,
+                                 "--landmarks", str(lm), "-q"])
+    assert r.exit_code == 0, r.output
+    assert len(csv.read_text().splitlines()) == 1 + 15
+    rep = json.loads((csv.parent / "retarget.json").read_text())
+    assert rep["source"] == str(style)
 
 
 def _glb_json(path: Path) -> dict:
