@@ -40,6 +40,7 @@ from scipy.spatial import cKDTree
 from stylespeaker.common.errors import InputError
 from stylespeaker.common.fileio import atomic_path, read_json
 
+from ..reconstruction.face_geometry import kabsch, smoothstep
 from ..reconstruction.mesh_sequence import MeshSequence
 
 TARGET_SUFFIXES: tuple[str, ...] = (".obj", ".ply", ".glb")
@@ -243,37 +244,18 @@ def read_landmarks(path: str | os.PathLike[str], target: TargetMesh) -> dict[str
 
 # -------------------------------------------------------------------------- geometry helpers
 
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    """3x² − 2x³ of x clipped to [0, 1] (C¹ fade)."""
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
 def _edges(faces: np.ndarray) -> np.ndarray:
     """(E, 2) unique undirected edges of a triangle list."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     return np.unique(np.sort(e, axis=1), axis=0)
 
 
-def _umeyama(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, bool]:
-    """Similarity y ≈ s·R·x + t by least squares (Umeyama 1991), proper rotation.
-
-    Args:
-        x, y: (K, 3) corresponding points (K ≥ 3, not collinear).
-
-    Returns:
-        s, R (3, 3), t (3,), and whether the best fit would have been a reflection (a sign
-        of left/right swapped landmarks).
-    """
-    mx, my = x.mean(0), y.mean(0)
-    xc, yc = x - mx, y - my
-    U, S, Vt = np.linalg.svd(yc.T @ xc / len(x))
-    mirrored = bool(np.linalg.det(U) * np.linalg.det(Vt) < 0)
-    D = np.diag([1.0, 1.0, -1.0 if mirrored else 1.0])
-    R = U @ D @ Vt
-    var = float((xc ** 2).sum() / len(x))
-    s = float(np.trace(np.diag(S) @ D) / var)
-    return s, R, my - s * R @ mx, mirrored
+def _similarity(x: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, bool]:
+    """Similarity y ≈ s·R·x + t (:func:`~..reconstruction.face_geometry.kabsch` with scale),
+    and whether the best fit would have been a reflection (left/right swapped landmarks)."""
+    R, s, t = kabsch(x, y, scale=True)
+    cov = (y - y.mean(0)).T @ (x - x.mean(0))
+    return s, R, t, bool(np.linalg.det(cov) < 0)
 
 
 def _vertex_rotations(x0: np.ndarray, x1: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -398,7 +380,7 @@ def _register(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
     if len(src) < 3 or sv[1] < 1e-3 * sv[0]:  # a similarity needs points off one line
         raise InputError(target.path, f"{len(src)} landmarks on one line of the face "
                                       "model cannot fix the pose: add points off it")
-    s, R, t, mirrored = _umeyama(x[src], dst)
+    s, R, t, mirrored = _similarity(x[src], dst)
     if not (math.isfinite(s) and s > 1e-9 * float(np.ptp(target.vertices, axis=0).max())):
         raise InputError(target.path, "the landmarks span no area on the target (all at one "
                                       "point?): check the --landmarks file")
@@ -524,7 +506,7 @@ def _embed(reg: _Registration, faces: np.ndarray, target: TargetMesh) -> _Embedd
     bary = points_to_barycentric(reg.registered[faces[tri]], p)
     bary = np.clip(np.nan_to_num(bary), 0.0, 1.0)  # degenerate triangles give NaN
     bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
-    w = 1.0 - _smoothstep((d - tol) / band)
+    w = 1.0 - smoothstep((d - tol) / band)
     w, rigid = _component_weights(target, d <= tol, w, tol)
     return _Embedding(tri, bary, w, rigid)
 
@@ -662,7 +644,7 @@ def _identity_plan(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
                    source: str) -> RetargetPlan:
     """Same topology: vertex i is vertex i; only the frame (similarity + local) is fitted."""
     x = template.astype(np.float64)
-    s, R, t, mirrored = _umeyama(x, target.vertices)
+    s, R, t, mirrored = _similarity(x, target.vertices)
     x0 = s * x @ R.T + t
     frames = s * _vertex_rotations(x0, target.vertices, _edges(faces)) @ R
     height = s * float(np.linalg.norm(x[LANDMARK_POINTS["forehead_top"]]
@@ -771,18 +753,6 @@ def retarget(seq: MeshSequence, target: TargetMesh,
     return plan.apply(seq)
 
 
-#: export formats a retargeted sequence can be written to (glb: the rig moved onto the target
-#: as morph targets, animated with the source's rig weights)
-TARGET_FORMATS = ("npz", "npy", "mp4", "obj", "ply", "pc2", "csv", "glb")
-
-
-def check_target_format(fmt: str, out: str | os.PathLike[str]) -> None:
-    """InputError if a retargeted animation cannot be written as ``fmt`` (e.g. ``glb``)."""
-    if fmt not in TARGET_FORMATS:
-        raise InputError(out, f"a retargeted animation cannot be written as {fmt} yet; use "
-                              f"{', '.join(TARGET_FORMATS)}")
-
-
 def with_rig_weights(seq: MeshSequence, face_model: Any = None) -> MeshSequence:
     """``seq`` (face model topology) with its rig weights: its own, else fitted (bounded least
     squares, ``exports.rig_coefficients``) — so that the retargeted sequence can be written as
@@ -806,7 +776,7 @@ def plan_from_files(target: str | os.PathLike[str], template: np.ndarray,
 
 
 __all__ = [
-    "TARGET_FORMATS", "TargetRig", "check_target_format",
+    "TargetRig",
     "plan_from_files", "with_rig_weights",
     "FADE_BAND", "LANDMARK_POINTS", "MAX_TARGET_VERTICES", "MIN_LANDMARKS", "ON_SURFACE",
     "RetargetPlan", "RetargetReport", "SurfaceIndex", "TargetMesh", "load_target",

@@ -27,31 +27,6 @@ BAR_S = 10.0
 FRAMES = 1800
 
 
-def outer_boundary(faces: np.ndarray) -> np.ndarray:
-    """The longest boundary loop of a triangle mesh (vertex ids in order)."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), 1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
-    nxt: dict[int, list[int]] = {}
-    for a, b in uniq[count == 1]:
-        nxt.setdefault(int(a), []).append(int(b))
-        nxt.setdefault(int(b), []).append(int(a))
-    loops, seen = [], set()
-    for start in nxt:
-        if start in seen:
-            continue
-        loop, prev, cur = [start], -1, start
-        seen.add(start)
-        while True:
-            cand = [v for v in nxt[cur] if v != prev and v not in seen]
-            if not cand:
-                break
-            prev, cur = cur, cand[0]
-            loop.append(cur)
-            seen.add(cur)
-        loops.append(loop)
-    return np.asarray(max(loops, key=len))
-
-
 def head_mesh(template: np.ndarray, faces: np.ndarray, rings: int = 80,
               per_edge: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The face model subdivided three times plus a skirt of ``rings`` rings extruded
@@ -61,7 +36,9 @@ def head_mesh(template: np.ndarray, faces: np.ndarray, rings: int = 80,
     v, f = template.astype(np.float64), faces.astype(np.int64)
     for _ in range(3):
         v, f = trimesh.remesh.subdivide(v, f)
-    loop = v[outer_boundary(f)]
+    from stylespeaker.reconstruction.face_geometry import boundary_loops
+
+    loop = v[max(boundary_loops(f), key=len)]   # the face's outer boundary
     pts = np.concatenate([loop[i] + (loop[(i + 1) % len(loop)] - loop[i]) * (j / per_edge)
                           for i in range(len(loop)) for j in range(per_edge)]).reshape(-1, 3)
     centre, L, n0 = loop.mean(0), len(pts), len(v)

@@ -438,16 +438,15 @@ LandmarksOpt = Annotated[Path | None, typer.Option(
                         "needed unless the target has the face model's topology.")]
 
 
-def _retarget_setup(target: Path, landmarks: Path | None, style: Path, fmt: str, output: Path,
-                    report: Path, force: bool) -> Any:
-    """``--target``: check the format and ``report`` (retarget.json) before any work, then
+def _retarget_setup(target: Path, landmarks: Path | None, style: Path, report: Path,
+                    force: bool) -> Any:
+    """``--target``: check ``report`` (retarget.json) before any work, then
     register the style's neutral face onto the head once; returns the RetargetPlan (its
     report is written by :func:`_write_retarget_report` once the animation is written)."""
-    from stylespeaker.adapt.retarget import check_target_format, plan_from_files
+    from stylespeaker.adapt.retarget import plan_from_files
     from stylespeaker.adapt.style_file import load_style
     from stylespeaker.common.fileio import check_output
 
-    check_target_format(fmt, output)
     check_output(report, force)
     return plan_from_files(target, load_style(style).template, landmarks, source=str(style))
 
@@ -492,8 +491,8 @@ def _animate_batch(batch: Path, style: list[Path], output: Path, fmt: str | None
     if fmt.lower() not in FORMATS:
         raise typer.BadParameter(f"unknown format {fmt!r}", param_hint="--format")
     report = output / "retarget.json"
-    plan = None if target is None else _retarget_setup(target, landmarks, style[0], fmt.lower(),
-                                                       output, report, force)
+    plan = None if target is None else _retarget_setup(target, landmarks, style[0], report,
+                                                       force)
     im = load_model(ckpt, dev, alpha=alpha)
     with _progress(quiet, "animating") as cb:
         result = animate_batch(batch, style, output, fmt, im, weights=w, fps=fps, force=force,
@@ -569,8 +568,8 @@ def animate(
         raise typer.BadParameter(str(e), param_hint="--format") from None
     check_output(output, force)
     report = output.parent / "retarget.json"
-    plan = None if target is None else _retarget_setup(target, landmarks, style[0], f, output,
-                                                       report, force)
+    plan = None if target is None else _retarget_setup(target, landmarks, style[0], report,
+                                                       force)
     im = load_model(ckpt, dev, alpha=alpha)
     with _progress(quiet, "animating") as cb:
         seq = run_animate(audio, list(style), im, weights=w, fps=fps,
@@ -611,7 +610,6 @@ def retarget(
     vertices and faces; only the face region moves, fading out to the rest of the head."""
     from stylespeaker.adapt.exports import export, resolve_format
     from stylespeaker.adapt.retarget import (
-        check_target_format,
         load_target,
         plan_retarget,
         read_landmarks,
@@ -623,7 +621,6 @@ def retarget(
         f = resolve_format(output, fmt)
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="--format") from None
-    check_target_format(f, output)
     report = output.parent / "retarget.json"
     for p in (output, report):
         check_output(p, force)

@@ -6,6 +6,8 @@ run-time API (``face_model.py``) is torch.
 
 from __future__ import annotations
 
+from collections import Counter, defaultdict
+
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse import csr_matrix
@@ -178,6 +180,36 @@ def rings_from_edges(edges: np.ndarray) -> list[list[int]]:
             seen.add(cur)
         out.append(ring)
     return out
+
+
+def boundary_loops(faces: np.ndarray) -> list[list[int]]:
+    """Ordered vertex loops of the mesh boundary (edges used by one triangle)."""
+    count: Counter[tuple[int, int]] = Counter()
+    for tri in faces.astype(np.int64):
+        for i in range(3):
+            u, v = int(tri[i]), int(tri[(i + 1) % 3])
+            count[(min(u, v), max(u, v))] += 1
+    adj: defaultdict[int, list[int]] = defaultdict(list)
+    for (u, v), c in count.items():
+        if c == 1:
+            adj[u].append(v)
+            adj[v].append(u)
+    seen: set[int] = set()
+    loops: list[list[int]] = []
+    for s in sorted(adj):
+        if s in seen:
+            continue
+        loop, prev, cur = [s], -1, s
+        seen.add(s)
+        while True:
+            nxt = [x for x in adj[cur] if x != prev and x not in seen]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            loop.append(cur)
+            seen.add(cur)
+        loops.append(loop)
+    return loops
 
 
 def split_ring(ring: list[int], vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

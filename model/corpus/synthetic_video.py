@@ -32,7 +32,6 @@ metres → image pixels, ``q = P[:3, :3] p + P[:3, 3]`` with ``P[:3, :3] = k · 
 from __future__ import annotations
 
 import os
-from collections import Counter, defaultdict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,7 @@ import numpy as np
 import torch
 
 from ...reconstruction.closed_loop import Truth, project
+from ...reconstruction.face_geometry import boundary_loops
 from ...reconstruction.face_model import FaceModel, astronaut_texture, load_face_model
 from ...reconstruction.render import Light, OrthographicCamera, random_light, render_sequence
 
@@ -290,7 +290,7 @@ def _contour(loop_px: np.ndarray, *, upper: bool) -> tuple[np.ndarray, np.ndarra
 
 def _mouth_loop(fm: FaceModel) -> list[int]:
     """The boundary loop of the mouth opening (contains vertex 13)."""
-    loops = [lp for lp in _boundary_loops(fm.arrays.faces) if 13 in lp]
+    loops = [lp for lp in boundary_loops(fm.arrays.faces) if 13 in lp]
     if len(loops) != 1:
         raise ValueError("face model: no mouth opening containing vertex 13")
     return loops[0]
@@ -299,36 +299,6 @@ def _mouth_loop(fm: FaceModel) -> list[int]:
 # --------------------------------------------------------------------------------------------
 # hole caps
 # --------------------------------------------------------------------------------------------
-def _boundary_loops(faces: np.ndarray) -> list[list[int]]:
-    """Ordered vertex loops of the mesh boundary (edges used by one triangle)."""
-    count: Counter[tuple[int, int]] = Counter()
-    for tri in faces.astype(np.int64):
-        for i in range(3):
-            u, v = int(tri[i]), int(tri[(i + 1) % 3])
-            count[(min(u, v), max(u, v))] += 1
-    adj: defaultdict[int, list[int]] = defaultdict(list)
-    for (u, v), c in count.items():
-        if c == 1:
-            adj[u].append(v)
-            adj[v].append(u)
-    seen: set[int] = set()
-    loops: list[list[int]] = []
-    for s in sorted(adj):
-        if s in seen:
-            continue
-        loop, prev, cur = [s], -1, s
-        seen.add(s)
-        while True:
-            nxt = [x for x in adj[cur] if x != prev and x not in seen]
-            if not nxt:
-                break
-            prev, cur = cur, nxt[0]
-            loop.append(cur)
-            seen.add(cur)
-        loops.append(loop)
-    return loops
-
-
 @dataclass(frozen=True)
 class HoleCaps:
     """Extra geometry that closes the eye and mouth openings (see the module docstring).
@@ -397,7 +367,7 @@ def hole_caps(fm: FaceModel, texture: np.ndarray | None = None, *, eye_depth_m: 
         raise ValueError(f"mouth must be 'color' or 'photo', got {mouth!r}")
     tex = astronaut_texture() if texture is None else np.asarray(texture)
     atlas, uv, dark = _atlas(fm, tex, mouth_color)
-    loops = _boundary_loops(fm.arrays.faces)
+    loops = boundary_loops(fm.arrays.faces)
     outline = max(loops, key=len)
     holes = [lp for lp in loops if lp is not outline]
     mouth_loop = [lp for lp in holes if 13 in lp]
