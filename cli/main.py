@@ -277,12 +277,14 @@ def demo(
 
 
 @app.command(epilog="Examples:\n\n  stylespeaker train data/synth -o runs/default\n\n"
+             "  stylespeaker train data/synth data/grid_s1 -o runs/mixed   # two corpora\n\n"
              "  stylespeaker train data/synth -o runs/default --resume   # after a stop\n\n"
              "  torchrun --nproc_per_node 2 -m stylespeaker.cli train data/synth -o runs/ddp")
 @cli_errors
 def train(
-    data_dir: Annotated[Path, typer.Argument(help="A corpus (metadata.json, or FaceFormer "
-                                             "layout with --dataset).")],
+    data_dir: Annotated[list[Path], typer.Argument(help="One or more corpora (metadata.json, "
+                                                   "or FaceFormer layout with --dataset), "
+                                                   "trained on together.")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Training folder: best/, "
                                          "last/, train_log.jsonl, resume state.")],
     config: Annotated[Path | None, typer.Option("--config", help="TrainConfig JSON (unknown "
@@ -306,7 +308,7 @@ def train(
             if cb:
                 cb(p.global_step, p.total_steps)
 
-        best = run_training(data_dir, output, config=config, resume=resume,
+        best = run_training(list(data_dir), output, config=config, resume=resume,
                             device=resolve_device(device), progress=on_step, dataset=dataset,
                             force=force)
     if not quiet:

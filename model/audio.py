@@ -83,19 +83,34 @@ class AudioEncoder(nn.Module):
     """Feature frames per second."""
     offset: float
     """Time in seconds of feature frame 0."""
+    frozen_dim: int | None = None
+    """Width of a frozen (not trained) first stage whose output training may precompute
+    per utterance (:meth:`frozen` → :meth:`adapt`); None = no such stage."""
 
     def features(self, audio: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
         """(B, N) waveform, (B,) valid samples → ((B, L, d_a) features, (B,) valid frames)."""
         raise NotImplementedError
 
+    def frozen(self, audio: Tensor, lengths: Tensor | None, fps: float,
+               num_frames: int) -> Tensor:
+        """(B, N) waveform → (B, T, frozen_dim) frozen features at ``fps`` (encoders with a
+        frozen stage only)."""
+        raise NotImplementedError(f"{type(self).__name__} has no frozen stage")
+
+    def adapt(self, frozen: Tensor, frame_lengths: Tensor) -> Tensor:
+        """(B, T, frozen_dim) frozen features, (B,) valid frames → (B, T, d_a)."""
+        raise NotImplementedError(f"{type(self).__name__} has no frozen stage")
+
     def forward(self, audio: Tensor, lengths: Tensor | None, fps: float,
-                num_frames: int) -> Tensor:
+                num_frames: int, frame_lengths: Tensor | None = None) -> Tensor:
         """Encode and resample.
 
         Args:
             audio: (B, N) float waveform at the configured sample rate (16 kHz), in [-1, 1].
             lengths: (B,) valid samples, or None when all are N.
             fps: motion frame rate. num_frames: T, motion frames to produce.
+            frame_lengths: (B,) valid motion frames (used by encoders that adapt at the
+                motion rate; the others mask by ``lengths``).
         Returns:
             (B, T, d_a) audio features at the motion frame rate.
         """

@@ -304,5 +304,9 @@ def _check_type(value: Any, tp: Any, name: str, source: str) -> Any:
             return float(value)
         if opt is str and isinstance(value, str):
             return value
-    want = " or ".join("null" if o is type(None) else o.__name__ for o in options)
+        if typing.get_origin(opt) is list and isinstance(value, list):
+            (item,) = typing.get_args(opt)
+            return [_check_type(v, item, f"{name}[{i}]", source) for i, v in enumerate(value)]
+    want = " or ".join("null" if o is type(None) else getattr(o, "__name__", str(o))
+                       for o in options)
     raise ConfigError(source, f"{name} must be {want}, not {value!r}")

@@ -482,5 +482,44 @@ def _open_ours(root: Path) -> DatasetIndex:
                         metadata=meta)
 
 
+def concat_datasets(indexes: Sequence[DatasetIndex]) -> DatasetIndex:
+    """One index over several corpora, trained on together (``train A B``).
+
+    The corpora must share the fps, units, vertex count and (where both have one) the faces;
+    subjects and sequence ids must be distinct. Splits are kept; the one-hot speaker order is
+    the first corpus's training speakers, then the second's, ...; ``root`` and ``metadata``
+    (face model id) are the first corpus's; ``kind`` is ``mixed`` unless all agree.
+
+    Raises:
+        InputError: naming the corpus that differs, or a subject / sequence id found twice.
+    """
+    if not indexes:
+        raise ValueError("no datasets to concatenate")
+    first = indexes[0]
+    subjects: dict[str, Path] = {}
+    seqs: list[SequenceInfo] = []
+    for ix in indexes:
+        for what, a, b in (("fps", ix.fps, first.fps), ("units", ix.units, first.units),
+                           ("vertex count", ix.num_vertices, first.num_vertices)):
+            if a != b:
+                raise InputError(ix.root, f"{what} {a} differs from {first.root}'s ({b})")
+        if ix.faces is not None and first.faces is not None and not np.array_equal(
+                ix.faces, first.faces):
+            raise InputError(ix.root, f"its triangles differ from {first.root}'s")
+        for s in ix.templates:
+            if s in subjects:
+                raise InputError(ix.root, f"subject {s!r} is also in {subjects[s]}")
+            subjects[s] = ix.root
+        seqs.extend(ix.sequences)
+    kinds = {ix.kind for ix in indexes}
+    return DatasetIndex(
+        root=first.root, kind=kinds.pop() if len(kinds) == 1 else "mixed", fps=first.fps,
+        units=first.units, sequences=sorted(seqs, key=lambda s: s.id),
+        templates={k: v for ix in indexes for k, v in ix.templates.items()},
+        train_subjects=[s for ix in indexes for s in ix.train_subjects],
+        faces=first.faces, metadata=first.metadata, sample_rate=first.sample_rate)
+
+
 __all__ = ["BIWI_SEEN", "BIWI_UNSEEN", "KINDS", "VOCASET_TEST", "VOCASET_TRAIN", "VOCASET_VAL",
-           "DatasetIndex", "Sample", "SequenceInfo", "TalkingFaceDataset", "open_dataset"]
+           "DatasetIndex", "Sample", "SequenceInfo", "TalkingFaceDataset", "concat_datasets",
+           "open_dataset"]

@@ -602,9 +602,22 @@ class StyleSpeaker(nn.Module):
         return self.speaking_extractor(self._style_input(motion, lengths), lengths)
 
     def encode_audio(self, audio: Tensor, num_frames: int,
-                     audio_lengths: Tensor | None = None) -> Tensor:
-        """A: waveform (B, N) at 16 kHz → (B, num_frames, d_a) at ``mesh.fps``."""
-        return self.audio_encoder(audio, audio_lengths, self.config.mesh.fps, num_frames)
+                     audio_lengths: Tensor | None = None,
+                     frame_lengths: Tensor | None = None,
+                     frozen_audio: Tensor | None = None) -> Tensor:
+        """A: waveform (B, N) at 16 kHz → (B, num_frames, d_a) at ``mesh.fps``.
+
+        ``frozen_audio``: the encoder's frozen stage already computed, (B, num_frames,
+        ``audio_encoder.frozen_dim``) at ``mesh.fps`` (training caches it per utterance);
+        then only the trainable part runs and ``audio`` gives the batch size only.
+        """
+        if frozen_audio is not None:
+            if frame_lengths is None:
+                frame_lengths = torch.full((frozen_audio.shape[0],), num_frames,
+                                           device=frozen_audio.device)
+            return self.audio_encoder.adapt(frozen_audio, frame_lengths)
+        return self.audio_encoder(audio, audio_lengths, self.config.mesh.fps, num_frames,
+                                  frame_lengths)
 
     def enhance_style(self, s_r: Tensor, s_a: Tensor,
                       alpha: float | None = None) -> tuple[Tensor, Tensor]:
@@ -624,7 +637,8 @@ class StyleSpeaker(nn.Module):
                 speaker_ids: Tensor | None = None,
                 audio_lengths: Tensor | None = None, frame_lengths: Tensor | None = None,
                 reference_lengths: Tensor | None = None, teacher_motion: Tensor | None = None,
-                alpha: float | None = None) -> StyleSpeakerOutput:
+                alpha: float | None = None,
+                frozen_audio: Tensor | None = None) -> StyleSpeakerOutput:
         """Training forward with teacher forcing: all T frames in parallel.
 
         Args:
@@ -642,6 +656,8 @@ class StyleSpeaker(nn.Module):
                 ``target_motion`` (e.g. a mix with the model's own detached predictions, for
                 scheduled sampling); frame t's input is teacher frame t − 1.
             alpha: α of eq. 2 (default ``style.alpha``).
+            frozen_audio: (B, T, ``audio_encoder.frozen_dim``) precomputed frozen audio
+                features at ``mesh.fps`` (:meth:`encode_audio`), or None.
         Returns:
             :class:`StyleSpeakerOutput` (``target_style`` = S_g).
         """
@@ -649,7 +665,7 @@ class StyleSpeaker(nn.Module):
         frame_lengths = _full(frame_lengths, target_motion)
         A, mem, s_r, s_a, s_bias, s_hat, pi, W, b = self._prepare(
             audio, T, audio_lengths, frame_lengths, reference_motion, reference_lengths,
-            speaker_style, alpha, speaker_ids)
+            speaker_style, alpha, speaker_ids, frozen_audio)
         if self.motion_proj is None:  # Z = D_v(A): every frame's input is the start token
             x = self.start.expand(B, T, -1)
         else:
@@ -673,14 +689,15 @@ class StyleSpeaker(nn.Module):
                  audio_lengths: Tensor | None = None,
                  num_frames: int | None = None, frame_lengths: Tensor | None = None,
                  reference_lengths: Tensor | None = None, alpha: float | None = None,
-                 use_cache: bool = True, parallel: bool | None = None) -> StyleSpeakerOutput:
+                 use_cache: bool = True, parallel: bool | None = None,
+                 frozen_audio: Tensor | None = None) -> StyleSpeakerOutput:
         """Inference (no gradients). With ``decoder.feedback = "motion"`` it is autoregressive
         (each frame's prediction is the next frame's decoder input); with ``"none"`` all
         frames are decoded in one parallel causal pass unless ``parallel=False``.
 
         Args:
             audio, template, reference_motion, speaker_style, speaker_ids, audio_lengths,
-                reference_lengths, alpha: as in :meth:`forward`.
+                reference_lengths, alpha, frozen_audio: as in :meth:`forward`.
             num_frames: T (default: the frames the longest audio covers at ``mesh.fps``,
                 ceil(N · fps / 16000)). frame_lengths: (B,) valid frames (default from
                 ``audio_lengths`` the same way).
@@ -705,7 +722,7 @@ class StyleSpeaker(nn.Module):
         T = int(frame_lengths.max()) if num_frames is None else num_frames
         A, mem, s_r, s_a, s_bias, s_hat, pi, W, b = self._prepare(
             audio, T, audio_lengths, frame_lengths, reference_motion, reference_lengths,
-            speaker_style, alpha, speaker_ids)
+            speaker_style, alpha, speaker_ids, frozen_audio)
         B, d, period = audio.shape[0], self.config.decoder.d_model, self.config.decoder.period
         if parallel is None:
             parallel = self.motion_proj is None
@@ -751,10 +768,11 @@ class StyleSpeaker(nn.Module):
     def _prepare(self, audio: Tensor, T: int, audio_lengths: Tensor | None,
                  frame_lengths: Tensor, reference_motion: Tensor | None,
                  reference_lengths: Tensor | None, speaker_style: Tensor | None,
-                 alpha: float | None, speaker_ids: Tensor | None = None
-                 ) -> tuple[Tensor, ...]:
+                 alpha: float | None, speaker_ids: Tensor | None = None,
+                 frozen_audio: Tensor | None = None) -> tuple[Tensor, ...]:
         """Audio features, decoder memory and every style quantity for a batch."""
-        A = self.encode_audio(audio, T, audio_lengths)                # (B, T, d_a)
+        A = self.encode_audio(audio, T, audio_lengths, frame_lengths,
+                              frozen_audio)                    # (B, T, d_a)
         mask = length_mask(frame_lengths, T)[..., None].to(A.dtype)
         A = A * mask
         mem = self.decoder.memory(self.audio_proj(A))

@@ -58,14 +58,15 @@ from .checkpoint import (
     save_train_state,
 )
 from .config import ConfigError, ModelConfig, _build
-from .datasets import DatasetIndex, SequenceInfo, open_dataset
+from .datasets import DatasetIndex, SequenceInfo, concat_datasets, open_dataset
+from .feature_cache import FrozenFeatureCache
 from .losses import StyleSpeakerCriterion, StyleSpeakerLoss, reconstruction_loss, trend_loss
 from .network import StyleSpeaker
 
 LOG = "train_log.jsonl"
 CONFIG_COPY = "train_config.json"
 BEST_METRICS = ("val_rec", "val_lve_mm", "val_lve_tf_mm")
-RESUME_FREE = ("epochs", "save_every_steps", "log_every_steps", "num_threads")
+RESUME_FREE = ("epochs", "save_every_steps", "log_every_steps", "num_threads", "feature_cache")
 """TrainConfig fields that may change when a run is resumed."""
 
 
@@ -106,6 +107,12 @@ class TrainConfig:
         reference_view_prob: with views, the probability that a training item's style
             reference is a view (another sentence of the same speaker seen through the front
             end) instead of clean motion. Validation always uses clean references.
+        data_weights: with several data folders, one weight per folder: each epoch draws
+            round(w · n) training items of a folder with n (every item ⌊w⌋ times, plus a
+            random subset of the rest, new each epoch); None = every item once.
+        feature_cache: folder for the per-utterance frozen audio features of encoders with a
+            frozen stage (Whisper; :mod:`~stylespeaker.model.feature_cache`); None =
+            ``<out_dir>/features``. Unused by the mel encoder.
     """
 
     epochs: int = 50
@@ -128,6 +135,8 @@ class TrainConfig:
     num_threads: int | None = None
     reference_views: str | None = None
     reference_view_prob: float = 0.5
+    data_weights: list[float] | None = None
+    feature_cache: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready nested dict (round-trips through :meth:`from_dict`)."""
@@ -171,6 +180,10 @@ class TrainConfig:
              "save_every_steps >= 0 and log_every_steps >= 1"),
             (self.num_threads is None or self.num_threads >= 1, "num_threads must be >= 1"),
             (0.0 <= self.reference_view_prob <= 1.0, "reference_view_prob must be in [0, 1]"),
+            (self.data_weights is None or (len(self.data_weights) >= 1 and all(
+                math.isfinite(w) and w >= 0 for w in self.data_weights)
+                and sum(self.data_weights) > 0),
+             "data_weights must be finite, >= 0 and not all 0"),
         ]
         for ok, problem in checks:
             if not ok:
@@ -287,14 +300,17 @@ class _Item:
     template: np.ndarray     # (V, 3)
     reference: np.ndarray    # (T_r, V, 3)
     speaker: int
+    frozen: np.ndarray | None = None   # (T, F) frozen audio features at the motion rate
 
 
 class _Loader:
-    """Loads and crops training items (from disk each time: nothing is cached, so memory stays
-    flat for any corpus size; a sequence is two small file reads)."""
+    """Loads and crops training items (from disk each time: only the frozen audio features of
+    a pretrained encoder are cached, ``features``; a sequence is two small file reads)."""
 
-    def __init__(self, index: DatasetIndex, fps: float, sample_rate: int) -> None:
+    def __init__(self, index: DatasetIndex, fps: float, sample_rate: int,
+                 features: FrozenFeatureCache | None = None) -> None:
         self.index, self.fps, self.sr = index, fps, sample_rate
+        self.features = features
         self.onehot = {s: i for i, s in enumerate(index.train_subjects)}
         train = index.split("train")
         self.by_speaker: dict[str, list[SequenceInfo]] = {}
@@ -340,6 +356,7 @@ class _Loader:
              max_ref: int | None, rng: np.random.Generator | None,
              view: bool = False) -> _Item:
         motion, audio = self.motion(info)
+        frozen = None if self.features is None else self.features.get(audio, motion.shape[0])
         if view:
             from .corpus.views import load_view
 
@@ -350,6 +367,8 @@ class _Loader:
         if max_frames is not None and motion.shape[0] > max_frames:
             t0 = int(rng.integers(motion.shape[0] - max_frames + 1)) if rng is not None else 0
             motion = motion[t0: t0 + max_frames]
+        if frozen is not None:
+            frozen = frozen[t0: t0 + motion.shape[0]]
         s0 = int(round(t0 * self.sr / self.fps))
         n = int(round(motion.shape[0] * self.sr / self.fps))
         audio = audio[s0: s0 + n]
@@ -359,7 +378,8 @@ class _Loader:
             r0 = int(rng.integers(rmotion.shape[0] - max_ref + 1)) if rng is not None else 0
             rmotion = rmotion[r0: r0 + max_ref]
         return _Item(motion=motion, audio=audio, template=self.index.templates[info.subject],
-                     reference=rmotion, speaker=self.onehot.get(info.subject, 0))
+                     reference=rmotion, speaker=self.onehot.get(info.subject, 0),
+                     frozen=frozen)
 
 
 def _collate(items: Sequence[_Item], device: torch.device) -> dict[str, Tensor]:
@@ -379,7 +399,13 @@ def _collate(items: Sequence[_Item], device: torch.device) -> dict[str, Tensor]:
 
     def lens(xs: list[int]) -> Tensor:
         return torch.tensor(xs, dtype=torch.long, device=device)
-    return {
+    extra: dict[str, Tensor] = {}
+    if items[0].frozen is not None:
+        frozen = np.zeros((B, T, items[0].frozen.shape[1]), np.float32)
+        for b, it in enumerate(items):
+            frozen[b, : it.frozen.shape[0]] = it.frozen
+        extra["frozen_audio"] = torch.from_numpy(frozen).to(device)
+    return {**extra,
         "audio": torch.from_numpy(audio).to(device),
         "target": torch.from_numpy(target).to(device),
         "reference": torch.from_numpy(ref).to(device),
@@ -422,6 +448,37 @@ def _face_model_id(index: DatasetIndex) -> str:
     return f"{index.kind}-v{index.num_vertices}"
 
 
+def _draw_counts(weights: list[float] | None, data: _RunData,
+                 data_dirs: Sequence[Path]) -> list[int]:
+    """Training items drawn per epoch from each data folder (``TrainConfig.data_weights``);
+    without weights one entry, the whole training split."""
+    if weights is None:
+        return [len(data.train)]
+    if len(weights) != len(data_dirs):
+        raise InputError(data_dirs[0], f"data_weights has {len(weights)} weights for "
+                                       f"{len(data_dirs)} data folders")
+    sizes = [data.sources.count(k) for k in range(len(data_dirs))]
+    counts = [int(round(w * n)) for w, n in zip(weights, sizes, strict=True)]
+    if sum(counts) == 0:
+        raise InputError(data_dirs[0], "data_weights draw no training item")
+    return counts
+
+
+def _weighted_pool(sources: Sequence[int], counts: Sequence[int],
+                   rng: np.random.Generator) -> list[int]:
+    """One epoch's items: per folder k with n_k items, every item ⌊c_k / n_k⌋ times plus a
+    random subset of c_k mod n_k items (so the epoch's size is fixed: Σ c_k)."""
+    pool: list[int] = []
+    for k, c in enumerate(counts):
+        idx = np.array([j for j, src in enumerate(sources) if src == k], dtype=np.int64)
+        if idx.size == 0 or c == 0:
+            continue
+        reps, rest = divmod(c, idx.size)
+        pool.extend(np.tile(idx, reps).tolist())
+        pool.extend(np.sort(rng.choice(idx, size=rest, replace=False)).tolist())
+    return pool
+
+
 # ─────────────────────────────────── model + criterion ───────────────────────────────────
 
 
@@ -435,7 +492,8 @@ class _TrainModule(nn.Module):
     def forward(self, b: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         out = self.model(b["audio"], b["template"], b["reference"], target_motion=b["target"],
                          audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
-                         reference_lengths=b["reference_lengths"], speaker_ids=b["speaker"])
+                         reference_lengths=b["reference_lengths"], speaker_ids=b["speaker"],
+                         frozen_audio=b.get("frozen_audio"))
         total, terms = self.criterion(out, b["target"], b["speaker"],
                                       self.model.config.mesh.motion_scale)
         return total, terms, out.speaker_style.detach()
@@ -478,7 +536,8 @@ def _validate(model: StyleSpeaker, loader: _Loader, seqs: Sequence[SequenceInfo]
         b = _collate(items, device)
         out = model(b["audio"], b["template"], b["reference"], target_motion=b["target"],
                     audio_lengths=b["audio_lengths"], frame_lengths=b["frame_lengths"],
-                    reference_lengths=b["reference_lengths"], speaker_ids=b["speaker"])
+                    reference_lengths=b["reference_lengths"], speaker_ids=b["speaker"],
+                    frozen_audio=b.get("frozen_audio"))
         mask = out.frame_mask
         n = int(mask.sum())
         rec_sum += float(reconstruction_loss(out.displacement, b["target"], mask, scale)) * n
@@ -491,7 +550,8 @@ def _validate(model: StyleSpeaker, loader: _Loader, seqs: Sequence[SequenceInfo]
                                  frame_lengths=b["frame_lengths"],
                                  num_frames=b["target"].shape[1],
                                  reference_lengths=b["reference_lengths"],
-                                 speaker_ids=b["speaker"])
+                                 speaker_ids=b["speaker"],
+                                 frozen_audio=b.get("frozen_audio"))
             lve_cl += _lve_sum(gen.displacement, b["target"], mask, lip) * unit_factor
         frames += n
     res = {"val_rec": rec_sum / frames, "val_trend": tre_sum / frames,
@@ -561,7 +621,7 @@ def _resolve_config(config: TrainConfig | str | os.PathLike[str] | None, out: Pa
 class _RunData:
     """What the corpus fixes for a run: splits, speaker order, face model, units, lips."""
 
-    root: Path                       # the data folder as given (logged)
+    root: Path                       # the (first) data folder as given (logged)
     index: DatasetIndex
     train: list[SequenceInfo]
     val: list[SequenceInfo]
@@ -572,11 +632,18 @@ class _RunData:
     unit_factor: float               # data units → mm (the val_lve_* metrics)
     lips: np.ndarray | None          # vertex indices of the LVE region (None = all)
     lip_region: str
+    roots: list[Path] = field(default_factory=list)   # every data folder
+    sources: list[int] = field(default_factory=list)  # data folder of each train sequence
 
     @classmethod
-    def open(cls, data_dir: Path, dataset: str, resumed: dict[str, Any] | None) -> _RunData:
-        """Open and check the corpus (``resumed``: the info of the state being resumed)."""
-        index = open_dataset(data_dir, dataset)
+    def open(cls, data_dirs: Sequence[Path], dataset: str,
+             resumed: dict[str, Any] | None) -> _RunData:
+        """Open and check the corpora (``resumed``: the info of the state being resumed);
+        several folders are concatenated (:func:`~.datasets.concat_datasets`)."""
+        indexes = [open_dataset(d, dataset) for d in data_dirs]
+        index = indexes[0] if len(indexes) == 1 else concat_datasets(indexes)
+        data_dir = data_dirs[0]
+        source_of = {s.id: k for k, ix in enumerate(indexes) for s in ix.split("train")}
         train_seqs = index.split("train")
         val_seqs = index.split("val")
         if not train_seqs:
@@ -595,7 +662,8 @@ class _RunData:
                    speakers=speakers, fingerprint=fingerprint,
                    face_model_id=_face_model_id(index), units=index.units,
                    unit_factor=1000.0 if index.units == "m" else 1.0, lips=lips,
-                   lip_region=lip_region)
+                   lip_region=lip_region, roots=list(data_dirs),
+                   sources=[source_of[s.id] for s in train_seqs])
 
     def model_config(self, cfg: TrainConfig, resumed: dict[str, Any] | None) -> ModelConfig:
         """``cfg.model`` completed from the data: vertex count, fps, speaker count (one-hot
@@ -670,14 +738,16 @@ class Trainer:
     Under DDP every rank has one; only rank 0 validates and writes.
     """
 
-    def __init__(self, data_dir: Path, out: Path, cfg: TrainConfig, dev: torch.device,
-                 dd: _Dist, *, dataset: str, resumed: dict[str, Any] | None,
+    def __init__(self, data_dirs: Sequence[Path], out: Path, cfg: TrainConfig,
+                 dev: torch.device, dd: _Dist, *, dataset: str,
+                 resumed: dict[str, Any] | None,
                  progress: Callable[[TrainProgress], None] | None,
                  log: Callable[[dict[str, Any]], None] | None, timing: _Throughput) -> None:
         self.out, self.cfg, self.dev, self.dd = out, cfg, dev, dd
         self.progress, self.log, self.timing = progress, log, timing
         self.resumed = resumed is not None
-        self.data = _RunData.open(data_dir, dataset, resumed)
+        self.data = _RunData.open(data_dirs, dataset, resumed)
+        data_dir = data_dirs[0]
         self.mcfg = self.data.model_config(cfg, resumed)
 
         torch.manual_seed(cfg.seed)
@@ -690,12 +760,18 @@ class Trainer:
         self.net: nn.Module = self.module          # the DDP wrapper once fit() starts
         self.loop = _LoopState()
 
+        features = None
+        if self.model.audio_encoder.frozen_dim is not None:
+            features = FrozenFeatureCache(self.model.audio_encoder, self.mcfg.mesh.fps,
+                                          Path(cfg.feature_cache) if cfg.feature_cache
+                                          else out / "features")
         self.loader = _Loader(self.data.index, float(self.data.index.fps),
-                              self.data.index.sample_rate)
+                              self.data.index.sample_rate, features)
         if cfg.reference_views:
             self._use_views(data_dir, Path(cfg.reference_views))
+        self.counts = _draw_counts(cfg.data_weights, self.data, data_dirs)
         self.sampler = torch.utils.data.DistributedSampler(
-            range(len(self.data.train)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
+            range(sum(self.counts)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
             seed=cfg.seed, drop_last=False)
         self.steps_per_epoch = math.ceil(len(self.sampler) / cfg.batch_size)
         self.total_steps = cfg.epochs * self.steps_per_epoch
@@ -780,6 +856,8 @@ class Trainer:
                          **common})
             return
         self.record({"event": "start", "data": str(data.root),
+                     **({"data_folders": [str(r) for r in data.roots],
+                         "draws_per_epoch": self.counts} if len(data.roots) > 1 else {}),
                      "train_sequences": len(data.train),
                      "reference_views": len(self.loader.views),
                      "val_sequences": len(data.val), "speakers": data.speakers,
@@ -787,6 +865,17 @@ class Trainer:
                      "lve_region": data.lip_region,
                      "parameters": sum(p.numel() for p in self.model.parameters()),
                      "device": str(self.dev), "threads": torch.get_num_threads(), **common})
+
+    def _warm_features(self) -> None:
+        """Fill the frozen-feature cache for every train and val sequence before the first
+        step (a ``features`` record says how many were computed and how long it took)."""
+        t0 = time.perf_counter()
+        cache, seqs = self.loader.features, self.data.train + self.data.val
+        for info in seqs:
+            motion, audio = self.loader.motion(info)
+            cache.get(audio, motion.shape[0])
+        self.record({"event": "features", "sequences": len(seqs), "computed": cache.computed,
+                     "folder": str(cache.folder), "seconds": round(time.perf_counter() - t0, 2)})
 
     # ── training ──
 
@@ -803,6 +892,8 @@ class Trainer:
                 tmp.write_text(json.dumps(cfg.to_dict(), indent=1) + "\n", encoding="utf-8")
         dd.barrier()
         self._log_start()
+        if self.loader.features is not None:
+            self._warm_features()
         start_epoch, skip = self.loop.epoch, self.loop.batch
         for epoch in range(start_epoch, cfg.epochs):
             lr = _lr_at(cfg, epoch)
@@ -848,14 +939,25 @@ class Trainer:
         """The collated items of ``batch`` (indices into the train split): crops, references
         and views drawn from a generator keyed on (seed, epoch, item)."""
         items = []
-        for j in batch:
-            s = self.data.train[j]
-            rng = _rng(self.cfg.seed, epoch, j)
+        pool = self._pool(epoch)
+        for p in batch:
+            s = self.data.train[pool[p] if pool is not None else p]
+            rng = _rng(self.cfg.seed, epoch, p)
             view = self.loader.view_for(s, rng)
             ref = view if view is not None else self.loader.reference_for(s, rng)
             items.append(self.loader.item(s, ref, self.cfg.max_frames, self.max_ref, rng,
                                           view=view is not None))
         return _collate(items, self.dev)
+
+    def _pool(self, epoch: int) -> list[int] | None:
+        """Train-split index of each sampler position in ``epoch`` (``data_weights``), or
+        None when every item is drawn once (the sampler's positions are the indices)."""
+        if self.cfg.data_weights is None:
+            return None
+        if getattr(self, "_pool_epoch", None) != epoch:
+            self._pool_epoch, self._pool_items = epoch, _weighted_pool(
+                self.data.sources, self.counts, _rng(self.cfg.seed, epoch, 2 ** 31 - 1))
+        return self._pool_items
 
     def train_step(self, epoch: int, bi: int, batch: Sequence[int], lr: float) -> None:
         """One optimiser step on batch ``bi`` of ``epoch``; then the centre update, the
@@ -929,7 +1031,8 @@ class Trainer:
         return metrics, is_best
 
 
-def train(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+def train(data_dir: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+          out_dir: str | os.PathLike[str],
           config: TrainConfig | str | os.PathLike[str] | None = None, resume: bool = False,
           device: str | torch.device = "auto",
           progress: Callable[[TrainProgress], None] | None = None,
@@ -938,7 +1041,9 @@ def train(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     """Train StyleSpeaker on a corpus; returns ``out_dir/best`` (a checkpoint directory).
 
     Args:
-        data_dir: a corpus folder (``open_dataset``; ``dataset`` gives the kind).
+        data_dir: a corpus folder (``open_dataset``; ``dataset`` gives the kind), or a list
+            of them trained on together (one face model, fps and units; distinct subjects;
+            ``TrainConfig.data_weights`` sets how often each is drawn).
         out_dir: the run folder (see the module docstring). It must not exist unless
             ``resume`` (continue the run saved there) or ``force`` (start over: removed).
         config: a :class:`TrainConfig`, a JSON file, or None (defaults). With ``resume`` the
@@ -963,15 +1068,19 @@ def train(data_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str],
     prev_threads = torch.get_num_threads()
     try:
         torch.use_deterministic_algorithms(True, warn_only=True)
-        return _run(Path(data_dir), Path(out_dir), config, resume, dev, dd, progress, log,
-                    dataset, force)
+        dirs = [Path(data_dir)] if isinstance(data_dir, str | os.PathLike) \
+            else [Path(d) for d in data_dir]
+        if not dirs:
+            raise InputError(out_dir, "no data folder given")
+        return _run(dirs, Path(out_dir), config, resume, dev, dd, progress, log, dataset,
+                    force)
     finally:
         torch.use_deterministic_algorithms(prev_det)
         torch.set_num_threads(prev_threads)
         dd.close()          # after _run: its Trainer (and DDP wrapper) is gone
 
 
-def _run(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[str] | None,
+def _run(data_dirs: list[Path], out: Path, config: TrainConfig | str | os.PathLike[str] | None,
          resume: bool, dev: torch.device, dd: _Dist,
          progress: Callable[[TrainProgress], None] | None,
          log: Callable[[dict[str, Any]], None] | None, dataset: str, force: bool) -> Path:
@@ -979,7 +1088,7 @@ def _run(data_dir: Path, out: Path, config: TrainConfig | str | os.PathLike[str]
     cfg, state, info = _resolve_config(config, out, resume, force, dd)
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    trainer = Trainer(data_dir, out, cfg, dev, dd, dataset=dataset,
+    trainer = Trainer(data_dirs, out, cfg, dev, dd, dataset=dataset,
                       resumed=info if resume else None, progress=progress, log=log,
                       timing=timing)
     if state is not None:
