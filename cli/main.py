@@ -744,6 +744,40 @@ def corpus_from_videos_cmd(
         typer.echo(f"wrote {out}")
 
 
+@corpus_app.command("grid", epilog="Example:\n\n  stylespeaker corpus grid data/grid_s1 "
+                    "data/grid_corpus --reconstructions cache/grid_s1_recon\n\n"
+                    "  # data/grid_s1/align/<id>.align, data/grid_s1/video/<id>.mpg")
+@cli_errors
+def corpus_grid_cmd(
+    grid_dir: Annotated[Path, typer.Argument(help="One GRID speaker: align/<id>.align and "
+                                             "video/<id>.mpg; the folder name is the "
+                                             "subject.")],
+    outdir: Annotated[Path, typer.Argument(help="Output folder.")],
+    fps: Annotated[float, typer.Option("--fps", help="Motion frame rate.")] = 30.0,
+    reconstructions: Annotated[Path | None, typer.Option(
+        "--reconstructions", help="Folder of precomputed <id>.npz MeshSequences at --fps "
+        "(clips without one are reconstructed).")] = None,
+    no_compensation: Annotated[bool, typer.Option(
+        "--no-compensation", help="Keep the front end's lips as they are (no closure at "
+        "the aligned /p b m/).")] = False,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Build a corpus from one GRID speaker (front end → meshes, lips closed at the aligned
+    bilabials); test-a is the lip-sync benchmark's held-out split."""
+    from stylespeaker.model.corpus.grid_corpus import ClosureCompensation, corpus_from_grid
+
+    check_fps(fps)
+    comp = ClosureCompensation(enabled=not no_compensation)
+    with _progress(quiet, "building GRID corpus") as cb:
+        out = corpus_from_grid(grid_dir, outdir, fps=fps, reconstructions=reconstructions,
+                               compensation=comp, force=force, device=resolve_device(device),
+                               progress=_stage_progress(cb))
+    if not quiet:
+        typer.echo(f"wrote {out}")
+
+
 @corpus_app.command("views", epilog="Example:\n\n  stylespeaker corpus views data/synth "
                     "--per-speaker 10 --workers 2\n\n  then train with "
                     '{"reference_views": "reference_views"} in the config')
