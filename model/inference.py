@@ -238,6 +238,17 @@ class InferenceModel:
         pi = self.network.primitive_weights(self._tensor(style)[None])[0].double().cpu().numpy()
         return pi / pi.sum()
 
+    def _frozen(self, samples: np.ndarray, T: int) -> torch.Tensor | None:
+        """The audio encoder's frozen stage over the *whole* waveform, (1, T, F) at the motion
+        rate, or None for encoders without one. A pretrained encoder thus hears each window
+        with its full context (≤ 30 s windows of its own) and runs once, not once per
+        generation window; training crops the same whole-utterance features."""
+        enc = self.network.audio_encoder
+        if enc.frozen_dim is None:
+            return None
+        x = self._tensor(samples if len(samples) else np.zeros(1, np.float32))[None]
+        return enc.frozen(x, None, self.fps, T)
+
     @torch.no_grad()
     def generate_motion(self, samples: np.ndarray, style: ArrayLike | None = None, *,
                         speaker_id: int | None = None, num_frames: int | None = None,
@@ -269,6 +280,7 @@ class InferenceModel:
         ids = None if style is not None else torch.tensor(
             [-1 if speaker_id is None else int(speaker_id)], device=self.device)
         zero = torch.zeros(V, 3, dtype=self.dtype, device=self.device)
+        frozen = self._frozen(samples, T)
         for k, (a, b) in enumerate(spans):
             if len(spans) == 1:
                 chunk = samples      # the whole waveform: nothing is cut at the end
@@ -279,7 +291,7 @@ class InferenceModel:
             out = self.network.generate(
                 self._tensor(chunk)[None], zero, speaker_style=style_t, speaker_ids=ids,
                 num_frames=n, frame_lengths=torch.tensor([n], device=self.device),
-                alpha=float(s.alpha))
+                alpha=float(s.alpha), frozen_audio=None if frozen is None else frozen[:, a:b])
             w = crossfade_weights(a, b, T, ov)
             acc[a:b] += w.astype(np.float32)[:, None, None] * out.displacement[0].float().cpu(
                 ).numpy()

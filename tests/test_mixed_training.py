@@ -186,3 +186,33 @@ def test_whisper_training_uses_the_cache(small_corpus: Path, tmp_path: Path) -> 
     smp = index.load(index.split("test-a")[0])
     motion = model.generate_motion(smp.audio, model.speaker_style(smp.motion))
     assert motion.shape[0] == smp.vertices.shape[0] and np.isfinite(motion).all()
+
+
+@needs_whisper
+def test_windowed_inference_encodes_the_audio_once(small_corpus: Path, tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Generation windows slice one whole-waveform pass of the frozen encoder, so a window
+    hears its context and the encoder runs once however many windows there are."""
+    from stylespeaker.model import whisper as W
+    from stylespeaker.model.inference import InferenceModel
+    from stylespeaker.model.network import StyleSpeaker
+
+    cfg = TrainConfig.from_dict(TINY_TRAIN).model
+    cfg.audio.kind = "whisper"
+    cfg.mesh.num_vertices = 12
+    torch.manual_seed(0)
+    net = StyleSpeaker(cfg).eval()
+    calls: list[int] = []
+    real = W.whisper_features
+    monkeypatch.setattr(W, "whisper_features",
+                        lambda a, n: calls.append(int(n[0])) or real(a, n))
+    audio = _speech(3.0)
+    style = np.zeros(cfg.style.d_s)
+    whole = InferenceModel(net, "cpu")
+    one = whole.generate_motion(audio, style)
+    assert calls == [len(audio)]
+    windowed = whole.with_settings(window_s=1.0, overlap_s=0.2)
+    many = windowed.generate_motion(audio, style)
+    assert calls == [len(audio)] * 2 and many.shape == one.shape
+    # a window's motion is the whole pass's motion there, up to the cross-fades
+    np.testing.assert_allclose(many[:20], one[:20], atol=1e-5)
