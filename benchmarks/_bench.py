@@ -272,3 +272,33 @@ def with_notes(text: str, path: str | os.PathLike[str], marker: str, *, new: str
     p = Path(path)
     old = p.read_text(encoding="utf-8") if p.is_file() else ""
     return text + marker + (old.split(marker, 1)[1] if marker in old else new)
+
+
+RECON_CACHE_ENV = "STYLESPEAKER_RECON_CACHE"
+"""Environment variable: a folder where :func:`reconstruct` keeps front-end reconstructions
+(unset = no cache). For re-running the real-media benchmarks on several checkpoints."""
+
+
+def reconstruct(video: str | os.PathLike[str], fps: float) -> Any:
+    """``reconstruct_video(video, fps, device="cpu")``'s MeshSequence, from the cache folder
+    named by ``$STYLESPEAKER_RECON_CACHE`` when it holds this file's reconstruction (key: the
+    video's sha256, fps and the front end's source files), else computed (and stored there)."""
+    import hashlib
+
+    from stylespeaker.reconstruction.mesh_sequence import MeshSequence
+    from stylespeaker.reconstruction.reconstruct import reconstruct_video
+
+    folder = os.environ.get(RECON_CACHE_ENV)
+    if not folder:
+        return reconstruct_video(video, fps=fps, device="cpu")[0]
+    h = hashlib.sha256(Path(video).read_bytes())
+    for src in sorted((ROOT / "reconstruction").glob("*.py")):   # front-end code changes
+        h.update(src.read_bytes())
+    h.update(f"|{float(fps)!r}".encode())
+    path = Path(folder) / f"{Path(video).stem}-{h.hexdigest()[:16]}.npz"
+    if path.is_file():
+        return MeshSequence.load(path)
+    seq = reconstruct_video(video, fps=fps, device="cpu")[0]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    seq.save(path, force=True)
+    return seq

@@ -218,10 +218,9 @@ def video_row(ctx: Context, clip: Path) -> dict[str, Any]:
     that the 3 s GRID clips keep their bilabials, most of which lie in the first half)."""
     from stylespeaker.adapt.extract import extract_style
     from stylespeaker.reconstruction.audio import Audio
-    from stylespeaker.reconstruction.reconstruct import reconstruct_video
     from stylespeaker.reconstruction.video import extract_audio
 
-    seq, _ = reconstruct_video(clip, fps=ctx.fps, device="cpu")
+    seq = _bench.reconstruct(clip, ctx.fps)
     samples, sr = extract_audio(clip, sr=ctx.lm.checkpoint.config.audio.sample_rate)
     # as real_media_check: the audio's time 0 is taken as the first video frame's
     speech = Audio(samples=samples[:int(round(seq.duration * sr))], sample_rate=sr,
@@ -240,16 +239,14 @@ def heldout_rows(ctx: Context, ids: Sequence[str], style_id: str,
     """The held-out grid_s1 clips, whole, each with the style of the s1 clip ``style_id``."""
     from stylespeaker.adapt.extract import extract_style
     from stylespeaker.reconstruction.audio import Audio
-    from stylespeaker.reconstruction.reconstruct import reconstruct_video
     from stylespeaker.reconstruction.video import extract_audio
 
-    ref, _ = reconstruct_video(_bench.GRID_S1 / "video" / f"{style_id}.mpg", fps=ctx.fps,
-                               device="cpu")
+    ref = _bench.reconstruct(_bench.GRID_S1 / "video" / f"{style_id}.mpg", ctx.fps)
     style = extract_style([ref], ctx.lm, name=f"grid_s1_{style_id}")
     rows = []
     for cid in ids:
         video = _bench.GRID_S1 / "video" / f"{cid}.mpg"
-        gt, _ = reconstruct_video(video, fps=ctx.fps, device="cpu")
+        gt = _bench.reconstruct(video, ctx.fps)
         samples, sr = extract_audio(video, sr=ctx.lm.checkpoint.config.audio.sample_rate)
         speech = Audio(samples=samples, sample_rate=sr, source=str(video))
         words = read_grid_align(_bench.GRID_S1 / "align" / f"{cid}.align")
