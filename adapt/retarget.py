@@ -73,6 +73,7 @@ FADE_BAND = 0.08    # motion fades from 1 to 0 over this distance off the face s
 MAX_PAIR = 0.10     # closest-point pairs farther apart than this are ignored in registration
 STIFFNESS = (10.0, 3.0, 1.0, 0.3, 0.1)  # membrane weight per non-rigid iteration
 LANDMARK_WEIGHT = 10.0  # per landmark, relative to 1 per closest-point pair
+AUTO_WEIGHT = 1.0  # per automatic point (~400 of them, each a few mm off: guides, not pins)
 WARN_LANDMARK_RMS = 0.03  # relative landmark residual above which the report warns
 WARN_FACE_COVERAGE = 0.8
 APPLY_CHUNK = 16  # frames per batched product in RetargetPlan.apply (cache-sized blocks)
@@ -90,12 +91,15 @@ class TargetMesh:
         path: the file it was read from (``"<array>"`` when built in memory).
         units: ``"m"`` for glb (glTF is metres by specification), else ``"target"`` (the
             file's own, unstated units); becomes the retargeted sequence's ``units``.
+        warnings: problems :func:`load_target` found but could work around (non-manifold
+            edges, degenerate triangles); copied into the report.
     """
 
     vertices: np.ndarray
     faces: np.ndarray
     path: str = "<array>"
     units: str = "target"
+    warnings: tuple[str, ...] = ()
 
     @property
     def num_vertices(self) -> int:
@@ -169,7 +173,35 @@ def load_target(path: str | os.PathLike[str],
         raise InputError(p, f"{bad} vertices have non-finite coordinates (NaN or inf)")
     if f.min() < 0 or f.max() >= len(v):
         raise InputError(p, "faces index vertices that do not exist")
-    return TargetMesh(v, f, os.fspath(p), "m" if p.suffix.lower() == ".glb" else "target")
+    return TargetMesh(v, f, os.fspath(p), "m" if p.suffix.lower() == ".glb" else "target",
+                      mesh_warnings(v, f, p))
+
+
+def mesh_warnings(v: np.ndarray, f: np.ndarray, path: str | os.PathLike[str] = "<array>"
+                  ) -> tuple[str, ...]:
+    """Problems of a triangle mesh that retargeting survives, one line each; InputError for
+    the ones it does not (every triangle of zero area: nothing to render or register).
+
+    - zero-area triangles (< 1e-12 of the squared bounding-box diagonal): skipped by the ray
+      casting and the closest points, harmless unless they are most of the mesh;
+    - non-manifold edges (shared by more than two triangles): the renderer and the
+      registration work, but the separate-part detection may join parts that touch there.
+    """
+    diag2 = float(np.sum(np.ptp(v, axis=0) ** 2))
+    area2 = np.sum(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]) ** 2, axis=1)
+    flat = int(np.count_nonzero(area2 <= (1e-12 * diag2) ** 2))
+    if flat == len(f):
+        raise InputError(path, f"all {len(f)} triangles have zero area (a degenerate mesh)")
+    out = []
+    if flat:
+        out.append(f"{flat} of {len(f)} triangles have zero area (ignored)")
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, count = np.unique(e, axis=0, return_counts=True)
+    nm = int(np.count_nonzero(count > 2))
+    if nm:
+        out.append(f"{nm} non-manifold edges (shared by more than 2 triangles): touching parts "
+                   "may be taken for one")
+    return tuple(out)
 
 
 # ------------------------------------------------------------------------------- landmarks
@@ -339,11 +371,12 @@ class _Registration:
 
 
 def _nonrigid(x0: np.ndarray, edges: np.ndarray, lm_src: np.ndarray, lm_dst: np.ndarray,
-              surface: SurfaceIndex, height: float) -> np.ndarray:
+              surface: SurfaceIndex, height: float, weight: float = LANDMARK_WEIGHT
+              ) -> np.ndarray:
     """Deform the aligned face ``x0`` (V, 3) toward the target surface.
 
     Each iteration minimises, over the registered vertices X,
-    ``LANDMARK_WEIGHT·Σ|X_l − y_l|² + Σ c_v|X_v − p_v|² + λ·Σ_edges |(X_a − X_b) − (x0_a − x0_b)|²``
+    ``weight·Σ|X_l − y_l|² + Σ c_v|X_v − p_v|² + λ·Σ_edges |(X_a − X_b) − (x0_a − x0_b)|²``
     with p_v the current closest target points (pairs farther than MAX_PAIR·height ignored)
     and λ decreasing over :data:`STIFFNESS` — one sparse least-squares solve per iteration.
     """
@@ -360,8 +393,8 @@ def _nonrigid(x0: np.ndarray, edges: np.ndarray, lm_src: np.ndarray, lm_dst: np.
     for lam in STIFFNESS:
         p, _, d = surface.closest(x)
         c = (d < MAX_PAIR * height).astype(np.float64)
-        A = lam * DtD + LANDMARK_WEIGHT * StS + sp.diags(c)
-        b = lam * (diff.T @ rest) + LANDMARK_WEIGHT * (sel.T @ lm_dst) + c[:, None] * p
+        A = lam * DtD + weight * StS + sp.diags(c)
+        b = lam * (diff.T @ rest) + weight * (sel.T @ lm_dst) + c[:, None] * p
         # landmarks pin the membrane's null space (translation); the tiny ridge only guards
         # against a target so far away that no pair is in reach and fewer landmarks than 3
         solve = factorized((A + sp.identity(V) * 1e-12 * height ** 2).tocsc())
@@ -369,12 +402,38 @@ def _nonrigid(x0: np.ndarray, edges: np.ndarray, lm_src: np.ndarray, lm_dst: np.
     return x
 
 
-def _register(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
-              surface: SurfaceIndex, landmarks: Mapping[str, int]) -> _Registration:
-    """Similarity from the landmarks, then :func:`_nonrigid`."""
+@dataclass
+class Correspondence:
+    """Face-model vertices and the target points they match (the registration's input).
+
+    Attributes:
+        src: (P,) face-model vertex indices; dst: (P, 3) target points, target units.
+        method: ``"landmarks"`` (a ``--landmarks`` file) or ``"auto"`` (render + MediaPipe).
+        weight: each pair's weight in the non-rigid step (closest-point pairs weigh 1).
+        axis: the view the face was found in (``"auto"`` only), e.g. ``"+z"``.
+        views: what each automatic view found (``"auto"`` only).
+    """
+
+    src: np.ndarray
+    dst: np.ndarray
+    method: str = "landmarks"
+    weight: float = LANDMARK_WEIGHT
+    axis: str | None = None
+    views: list[str] = field(default_factory=list)
+
+
+def landmark_correspondence(target: TargetMesh,
+                            landmarks: Mapping[str, int]) -> Correspondence:
+    """The :class:`Correspondence` of a ``--landmarks`` mapping (name -> target vertex)."""
     names = list(landmarks)
-    src = np.array([LANDMARK_POINTS[n] for n in names])
-    dst = target.vertices[[landmarks[n] for n in names]]
+    return Correspondence(np.array([LANDMARK_POINTS[n] for n in names], np.int64),
+                          target.vertices[[landmarks[n] for n in names]])
+
+
+def _register(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
+              surface: SurfaceIndex, corr: Correspondence) -> _Registration:
+    """Similarity from the correspondences, then :func:`_nonrigid`."""
+    src, dst = corr.src, corr.dst
     x = template.astype(np.float64)
     sv = np.linalg.svd(x[src] - x[src].mean(0), compute_uv=False)
     if len(src) < 3 or sv[1] < 1e-3 * sv[0]:  # a similarity needs points off one line
@@ -387,7 +446,7 @@ def _register(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
     x0 = s * x @ R.T + t
     height = s * float(np.linalg.norm(x[LANDMARK_POINTS["forehead_top"]]
                                       - x[LANDMARK_POINTS["chin"]]))
-    reg = _nonrigid(x0, _edges(faces), src, dst, surface, height)
+    reg = _nonrigid(x0, _edges(faces), src, dst, surface, height, corr.weight)
     return _Registration(s, R, t, x0, reg, height, mirrored)
 
 
@@ -399,7 +458,8 @@ class RetargetReport:
 
     Attributes:
         source, target: file names (or ``"<sequence>"``/``"<array>"``).
-        method: ``"identity"`` (same topology) or ``"landmarks"``.
+        method: ``"identity"`` (same topology), ``"landmarks"`` (a ``--landmarks`` file) or
+            ``"auto"`` (render + MediaPipe + ray casting, :mod:`.retarget_auto`).
         landmarks: number of correspondences used.
         scale: similarity scale (target units per metre of the face model).
         face_height: registered forehead-to-chin distance in target units.
@@ -411,8 +471,10 @@ class RetargetReport:
         face_coverage: fraction of face-model vertices that found the target surface within
             ON_SURFACE·face_height.
         rigid_components: separate parts kept still (eyes, teeth...).
-        seconds: time to prepare the transfer (registration + embedding).
-        warnings: one line each.
+        seconds: time to prepare the transfer (face search, registration, embedding).
+        axis: ``"auto"``: the view the face was found in (``"+z"``, ``"-x"``...), else None.
+        views: ``"auto"``: what each view tried found, in order.
+        warnings: one line each (the target's own, e.g. non-manifold edges, come first).
     """
 
     source: str
@@ -429,6 +491,8 @@ class RetargetReport:
     face_coverage: float
     rigid_components: int
     seconds: float = 0.0
+    axis: str | None = None
+    views: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -660,30 +724,42 @@ def _identity_plan(template: np.ndarray, faces: np.ndarray, target: TargetMesh,
 
 
 def _quality(reg: _Registration, emb: _Embedding, target: TargetMesh, surface: SurfaceIndex,
-             landmarks: Mapping[str, int], source: str) -> RetargetReport:
-    """The report of a landmark registration: residuals, coverage and warnings."""
-    src = [LANDMARK_POINTS[n] for n in landmarks]
-    res = reg.registered[src] - target.vertices[list(landmarks.values())]
+             corr: Correspondence, source: str) -> RetargetReport:
+    """The report of a registration: residuals, coverage and warnings."""
+    res = reg.registered[corr.src] - corr.dst
     lm_rms = float(np.sqrt((res ** 2).sum(1).mean()))
     _, _, d = surface.closest(reg.registered)
     h = reg.face_height
     near = d < MAX_PAIR * h
     cp_rms = float(np.sqrt((d[near] ** 2).mean())) if near.any() else float("nan")
     face_cov = float(np.mean(d <= ON_SURFACE * h))
-    warn = []
+    warn = list(target.warnings)
     if reg.mirrored:
         warn.append("the landmarks fit best mirrored: left and right may be swapped")
     if lm_rms > WARN_LANDMARK_RMS * h:
-        warn.append(f"landmark residual {lm_rms / h:.1%} of the face height: check the "
-                    "landmark file (order, names)")
+        warn.append(f"landmark residual {lm_rms / h:.1%} of the face height: " + (
+            "check the result, or pass --landmarks FILE" if corr.method == "auto"
+            else "check the landmark file (order, names)"))
     if face_cov < WARN_FACE_COVERAGE:
         warn.append(f"only {face_cov:.0%} of the face model found the target surface")
     return RetargetReport(
-        source=source, target=target.path, method="landmarks", landmarks=len(landmarks),
+        source=source, target=target.path, method=corr.method, landmarks=len(corr.src),
         scale=reg.scale, face_height=h, landmark_rms=lm_rms, landmark_rms_rel=lm_rms / h,
         closest_rms=cp_rms, closest_rms_rel=cp_rms / h,
         target_coverage=float(np.mean(emb.weight > 0)), face_coverage=face_cov,
-        rigid_components=emb.rigid_components, warnings=warn)
+        rigid_components=emb.rigid_components, axis=corr.axis, views=list(corr.views),
+        warnings=warn)
+
+
+def auto_correspondence(template: np.ndarray, target: TargetMesh) -> Correspondence:
+    """Automatic correspondence (:func:`.retarget_auto.find_face`): the MediaPipe points
+    lifted onto the target, each matching its face-model vertex, at
+    :data:`AUTO_WEIGHT` each (they are a few mm off, so the closest-point term leads)."""
+    from .retarget_auto import find_face
+
+    found = find_face(target.vertices, target.faces, template, target.path)
+    return Correspondence(found.src, found.points, "auto", AUTO_WEIGHT, found.axis,
+                          found.views)
 
 
 def _interp_matrix(emb: _Embedding, faces: np.ndarray, V: int) -> tuple[sp.csr_matrix,
@@ -706,35 +782,32 @@ def plan_retarget(template: np.ndarray, target: TargetMesh,
     Args:
         template: (V, 3) the source's neutral face on the face model's topology, metres.
         target: the mesh to animate.
-        landmarks: name -> target vertex (:func:`read_landmarks`); None = identity
-            correspondence, which needs the target to have the face model's topology.
+        landmarks: name -> target vertex (:func:`read_landmarks`); None = the identity for
+            a target of the face model's topology, else automatic (:func:`auto_correspondence`).
         source: the source's name for the report.
 
     Raises:
-        InputError: no landmarks for a target of another topology (automatic correspondence
-            is not available yet), or degenerate landmarks.
+        InputError: no face found automatically (use ``--landmarks``), or degenerate
+            landmarks.
     """
     from ..reconstruction.face_model import build_face_model_arrays
 
     t0 = time.perf_counter()
     faces = build_face_model_arrays().faces.astype(np.int64)
     _check_inputs(template, len(build_face_model_arrays().template), target, source)
-    if landmarks is None:
-        if not _same_topology(target, faces, len(template)):
-            raise InputError(target.path, "automatic correspondence is not available yet for a "
-                             f"mesh of another topology ({target.num_vertices} vertices): pass "
-                             "--landmarks FILE with target vertices for the documented points "
-                             f"({', '.join(LANDMARK_POINTS)})")
+    if landmarks is None and _same_topology(target, faces, len(template)):
         plan = _identity_plan(template, faces, target, source)
     else:
         surface = SurfaceIndex(target.vertices, target.faces)
-        reg = _register(template, faces, target, surface, landmarks)
+        corr = (auto_correspondence(template, target) if landmarks is None
+                else landmark_correspondence(target, landmarks))
+        reg = _register(template, faces, target, surface, corr)
         emb = _embed(reg, faces, target)
         interp, active = _interp_matrix(emb, faces, len(template))
         frames = reg.scale * _vertex_rotations(reg.aligned, reg.registered,
                                                _edges(faces)) @ reg.rotation
         plan = RetargetPlan(target, interp, active, frames,
-                            _quality(reg, emb, target, surface, landmarks, source))
+                            _quality(reg, emb, target, surface, corr, source))
     plan.report.seconds = time.perf_counter() - t0
     return plan
 

@@ -436,8 +436,9 @@ def _parse_weights(weights: str | None, n: int) -> list[float] | None:
 TargetOpt = Annotated[Path | None, typer.Option(
     "--target", help="Animate this head mesh (obj, ply, glb) instead of the face model.")]
 LandmarksOpt = Annotated[Path | None, typer.Option(
-    "--landmarks", help="The target's vertex index of each named face point (docs/retarget.md); "
-                        "needed unless the target has the face model's topology.")]
+    "--landmarks", help="The target's vertex index of each named face point (docs/retarget.md). "
+                        "Without it the face is found automatically (renders from +z, -z, "
+                        "+x, -x, -y, +y and MediaPipe landmarks); use it when that fails.")]
 
 
 def _retarget_setup(target: Path, landmarks: Path | None, style: Path, report: Path,
@@ -588,8 +589,10 @@ def animate(
 
 
 @app.command(epilog="Examples:\n\n  stylespeaker retarget anim.npz --target head.obj "
-             "--landmarks head_points.json -o head.pc2\n\n  stylespeaker retarget anim.npz "
-             "--target head.glb --landmarks head_points.txt -o head.mp4 --audio speech.wav")
+             "-o head.pc2   (face found automatically)\n\n  stylespeaker retarget anim.npz "
+             "--target head.obj --landmarks head_points.json -o head.pc2\n\n  "
+             "stylespeaker retarget anim.npz --target head.glb --landmarks head_points.txt "
+             "-o head.mp4 --audio speech.wav")
 @cli_errors
 def retarget(
     meshseq: Annotated[Path, typer.Argument(help="A MeshSequence .npz on the face model "

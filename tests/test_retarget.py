@@ -166,8 +166,7 @@ def test_identity_topology_is_a_frame_change(fm, source):
     expect = source.motion.astype(np.float64) @ ROT.T * UNITS
     assert np.allclose(out.motion, expect, atol=1e-4 * UNITS * 1e-3)
     other = RT.TargetMesh(*_permute(target.vertices, target.faces.astype(np.int64), 0))
-    with pytest.raises(InputError, match="--landmarks FILE"):
-        RT.retarget(source, other)
+    assert RT.retarget(source, other).meta["retarget"]["method"] == "auto"  # not the identity
 
 
 def test_plan_reused_and_vectorised(fm, source):
@@ -248,6 +247,7 @@ def test_load_target_formats(tmp_path, fm):
     ("cloud.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "point cloud"),
     ("nan.obj", "v 0 0 nan\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
     ("junk.ply", "ply\nformat nonsense\n", "not a readable mesh"),
+    ("line.obj", "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n", "zero area"),
 ])
 def test_bad_targets(tmp_path, name, content, message):
     p = tmp_path / name
@@ -386,9 +386,12 @@ def test_cli_retarget(tmp_path, fm, source, device):
         r = run.invoke(app, args)
         assert r.exit_code in (1, 2) and msg in r.output, r.output
         assert "Traceback" not in r.output
-    r = run.invoke(app, ["retarget", str(seq), "--target", str(head), "-o",
-                         str(tmp_path / "z.npz")])                 # no landmarks: named
-    assert r.exit_code == 1 and "--landmarks" in r.stderr
+    ball = tmp_path / "ball.obj"     # no face to find automatically: the views and the way out
+    trimesh.creation.icosphere(3).export(ball)
+    r = run.invoke(app, ["retarget", str(seq), "--target", str(ball), "-o",
+                         str(tmp_path / "z.npz")])
+    assert r.exit_code == 1 and "no face found" in r.stderr and "--landmarks" in r.stderr
+    assert "Traceback" not in r.output and not (tmp_path / "z.npz").exists()
 
 
 def test_cli_animate_onto_target(tmp_path, fm, source, tiny_run, device):
