@@ -1,10 +1,10 @@
-"""Retarget an animation of the default face model onto any head mesh (issue 14, first slice).
+"""Retarget an animation of the default face model onto any head mesh (issue 14).
 
 Pipeline (all linear algebra on CPU, numpy/scipy/trimesh; see ``docs/retarget.md``):
 
 1. **Correspondence**: the identity when the target *is* the face model's topology, else a list
-   of named face points picked on the target (:data:`LANDMARK_POINTS`, ``--landmarks FILE``).
-   Automatic correspondence (render + MediaPipe) is the next slice.
+   of named face points picked on the target (:data:`LANDMARK_POINTS`, ``--landmarks FILE``),
+   else automatic (:mod:`.retarget_auto`: renders from six axes, MediaPipe, ray casting).
 2. **Registration** of the source face (the sequence's template, 468 vertices) to the target:
    a similarity (Umeyama) from the landmarks, then a few non-rigid iterations (landmark +
    closest-point terms with a decreasing membrane stiffness on the face mesh's edges, one
