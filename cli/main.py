@@ -683,7 +683,8 @@ app.add_typer(corpus_app, name="corpus")
 
 
 @corpus_app.command("synth", epilog="Examples:\n\n  stylespeaker corpus synth data/synth\n\n"
-                    "  stylespeaker corpus synth data/tiny --small --seed 3")
+                    "  stylespeaker corpus synth data/tiny --small --seed 3\n\n"
+                    "  stylespeaker corpus synth data/synth_mixed --tts mixed")
 @cli_errors
 def corpus_synth(
     outdir: Annotated[Path, typer.Argument(help="Output folder (FaceFormer layout + "
@@ -702,6 +703,10 @@ def corpus_synth(
     voices: Annotated[str, typer.Option("--voices", help="speaker: one voice per speaker; "
                                         "utterance: a voice per utterance, independent of "
                                         "the motion style.")] = "speaker",
+    tts: Annotated[str, typer.Option("--tts", help="espeak: every speaker by espeak-ng; "
+                                     "piper: by the Piper neural voice (extra `piper`); "
+                                     "mixed: every other seen and unseen speaker by "
+                                     "Piper.")] = "espeak",
     quiet: Quiet = False,
     force: Force = False,
 ) -> None:
@@ -716,7 +721,8 @@ def corpus_synth(
     with _progress(quiet, "synthesising") as cb:
         out = synth_corpus(outdir, speakers=speakers, unseen=unseen, sentences=sentences,
                            seed=seed, small=small, fps=fps, augment=augment, force=force,
-                           progress=_stage_progress(cb), voices=voices)
+                           progress=_stage_progress(cb), voices=voices,
+                           tts=tts)
     if not quiet:
         typer.echo(f"wrote {out}")
 

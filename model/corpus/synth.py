@@ -58,6 +58,15 @@ SMALL = {"speakers": 4, "unseen": 2, "sentences": 6}
 """``--small``: 4 seen + 2 unseen speakers × 6 sentences (36 utterances, a few seconds)."""
 REFERENCE_SPLIT = (32, 4, 4)
 """Train / val / Test-A sentences per seen speaker at 40 sentences; scaled otherwise."""
+TTS_CHOICES = ("espeak", "piper", "mixed")
+"""``--tts``: every speaker by espeak-ng (default), by Piper, or every other one by Piper."""
+
+
+def uses_piper(tts: str, seen: bool, index: int) -> bool:
+    """Whether a speaker is voiced by Piper: ``index`` counts within the seen or the unseen
+    speakers (0-based); ``mixed`` gives Piper to the odd ones (S02, S04…, U02, U04…)."""
+    del seen  # the same rule for both groups, kept in the signature for clarity at call sites
+    return tts == "piper" or (tts == "mixed" and index % 2 == 1)
 
 
 def split_counts(sentences: int) -> tuple[int, int, int]:
@@ -103,6 +112,14 @@ def _voice_for(rng: np.random.Generator, voices: list[str]) -> dict[str, Any]:
     }
 
 
+def _piper_voice(rng: np.random.Generator, piper: Any) -> dict[str, Any]:
+    """A Piper voice (:func:`~.piper_tts.sample_params`) and its engine seed."""
+    params = piper.sample_params(rng)
+    return {"engine": "piper", "model": piper.VOICE_ID, **asdict(params),
+            "pitch_factor": round(params.pitch_factor, 6),
+            "engine_seed": int(rng.integers(2**31 - 1))}
+
+
 def _phones_json(utt: Any) -> dict[str, Any]:
     return {
         "text": utt.text,
@@ -139,6 +156,8 @@ class _Plan:
     fm: Any  # float64 face model: templates and vertices
     fm32: Any  # float32 face model: identity std, lip geometry, faces
     tts: Any  # the tts module (imported only once the arguments are checked)
+    engines: str = "espeak"  # --tts: espeak | piper | mixed
+    piper: Any = None  # the piper_tts module when some speaker uses it
 
     def rng(self, *key: int) -> np.random.Generator:
         """The generator of one stream (1: a speaker, 2: an utterance, 3: its own voice)."""
@@ -165,7 +184,8 @@ class _Collected:
 def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int = 8,
                  sentences: int = 40, seed: int = 0, small: bool = False, fps: float = 30.0,
                  augment: bool = False, force: bool = False,
-                 progress: Progress | None = None, voices: str = "speaker") -> Path:
+                 progress: Progress | None = None, voices: str = "speaker",
+                 tts: str = "espeak") -> Path:
     """Generate the synthetic corpus (what ``stylespeaker corpus synth`` calls).
 
     Args:
@@ -184,6 +204,9 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
             voice drawn per utterance, independent of the motion style, so that a model
             cannot recognise training speakers by their voice instead of using the style
             reference (the voice is recorded per utterance in metadata either way).
+        tts: ``"espeak"`` (default; the corpus is byte-identical to before the option),
+            ``"piper"`` (every speaker by the Piper voice, extra ``piper``) or ``"mixed"``
+            (:func:`uses_piper`). Voices are recorded with an ``engine`` key unless espeak.
 
     Returns:
         ``outdir`` as a Path. Files: ``wav/`` 16 kHz mono PCM-16, ``vertices_npy/`` float32
@@ -192,20 +215,28 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
 
     Raises:
         InputError: bad counts, an existing output without ``force``, espeak-ng missing
-            (``tts`` extra).
+            (``tts`` extra) or Piper missing (``piper`` extra) when asked for.
     """
     if small:
         speakers, unseen, sentences = SMALL["speakers"], SMALL["unseen"], SMALL["sentences"]
     _check_counts(speakers, unseen, sentences, fps)
     if voices not in ("speaker", "utterance"):
         raise InputError("--voices", f"must be speaker or utterance, got {voices!r}")
+    if tts not in TTS_CHOICES:
+        raise InputError("--tts", f"must be one of {', '.join(TTS_CHOICES)}, got {tts!r}")
     counts = split_counts(int(sentences))
     out = check_output(outdir, force)
-    from . import tts  # raises TTSUnavailableError (an InputError) without the extra
+    from . import tts as espeak  # raises TTSUnavailableError (an InputError) without the extra
 
+    piper = None
+    if tts != "espeak":
+        from . import piper_tts as piper
+
+        piper.load_model()  # raises TTSUnavailableError without the piper extra
     plan = _Plan(seed=int(seed), fps=float(fps), sentences=int(sentences), counts=counts,
-                 voices=voices, augment=augment, voice_names=tts.list_voices("en"),
-                 fm=load_face_model(dtype=torch.float64), fm32=load_face_model(), tts=tts)
+                 voices=voices, augment=augment, voice_names=espeak.list_voices("en"),
+                 fm=load_face_model(dtype=torch.float64), fm32=load_face_model(), tts=espeak,
+                 engines=tts, piper=piper)
     seen_names, unseen_names = speaker_names(int(speakers), int(unseen))
     total = (len(seen_names) + len(unseen_names)) * plan.sentences
     got = _Collected()
@@ -213,36 +244,50 @@ def synth_corpus(outdir: str | os.PathLike[str], speakers: int = 36, unseen: int
         for d in (L.WAV_DIR, L.VERTICES_DIR, L.PHONEMES_DIR, L.COEFFICIENTS_DIR):
             (tmp / d).mkdir()
         for k, subject in enumerate(seen_names + unseen_names):
-            _synth_speaker(tmp, plan, got, k, subject, k < len(seen_names), progress, total)
+            seen = k < len(seen_names)
+            by_piper = uses_piper(tts, seen, k if seen else k - len(seen_names))
+            _synth_speaker(tmp, plan, got, k, subject, seen, by_piper, progress, total)
         L.write_templates(tmp / L.TEMPLATES, got.templates)
         L.write_faces(tmp, plan.fm32.faces, plan.fm32.arrays.template)
         meta = _metadata(seed, fps, plan.fm32, int(speakers), int(unseen), plan.sentences,
                          small, augment, seen_names, unseen_names, counts, got.splits,
                          got.speakers, got.utterances)
+        if tts != "espeak":  # the default corpus's metadata stays as it was
+            meta["options"]["tts"] = tts
         L.write_json(tmp / L.METADATA, meta)
     return out
 
 
 def _synth_speaker(tmp: Path, plan: _Plan, got: _Collected, k: int, subject: str, seen: bool,
-                   progress: Progress | None, total: int) -> None:
+                   by_piper: bool, progress: Progress | None, total: int) -> None:
     """Speaker ``k``: style, voice and template from its own generator, then its sentences
-    (each written as it is made; the vertices in one batch at the end)."""
+    (each written as it is made; the vertices in one batch at the end). A Piper speaker's
+    voice comes from its own stream ``[seed, 4, k]`` (one engine, seeded from it, for all its
+    sentences), so its style, template and sentences are those of the espeak corpus."""
     srng = plan.rng(1, k)
     style = sample_style(srng, identity_std=plan.fm32.arrays.identity_std)
     voice = _voice_for(srng, plan.voice_names)
+    engine = None
+    if by_piper:
+        voice = _piper_voice(plan.rng(4, k), plan.piper)
+        engine = plan.piper.PiperEngine(voice["engine_seed"])
+    elif plan.engines != "espeak":
+        voice = {"engine": "espeak", **voice}
     ident = torch.tensor(style.identity, dtype=torch.float64)
     template = plan.fm.neutral(ident)  # (V, 3) float64 metres
     got.templates[subject] = template.numpy().astype(np.float32)
     texts = make_sentences(plan.sentences, seed=plan.seed * 1_000_003 + k)
     got.speakers[subject] = {"seen": seen, "index": k, "style": style.to_dict(),
                              "voice": voice if plan.voices == "speaker" else None}
+    if plan.engines != "espeak":
+        got.speakers[subject]["engine"] = "piper" if by_piper else "espeak"
     coeff_list: list[np.ndarray] = []
     ids: list[str] = []
     for j, text in enumerate(texts):
         sid = L.sequence_id(subject, sentence_name(j, plan.sentences))
         split = plan.split(seen, j)
         coeffs, got.utterances[sid] = _synth_utterance(tmp, plan, k, j, sid, subject, split,
-                                                       text, style, voice)
+                                                       text, style, voice, engine)
         coeff_list.append(coeffs)
         ids.append(sid)
         got.splits[split].append(sid)
@@ -250,17 +295,22 @@ def _synth_speaker(tmp: Path, plan: _Plan, got: _Collected, k: int, subject: str
     _write_vertices(tmp, plan.fm, template, ids, coeff_list)
 
 
-def _synth_utterance(tmp: Path, plan: _Plan, k: int, j: int, sid: str, subject: str,
-                     split: str, text: str, style: SpeakerStyle, voice: dict[str, Any]
-                     ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Sentence ``j`` of speaker ``k``: condition, speech, rig curves, (augmented) audio.
-
-    Writes its wav and phoneme JSON; returns (coefficients (T, K) float32, its metadata).
-    Draws from the utterance's generator in this order: condition, espeak seed,
-    articulation, augmentation.
-    """
-    urng = plan.rng(2, k, j)
-    cond = sample_condition(urng)
+def _speak(plan: _Plan, k: int, j: int, text: str, cond: SpeechCondition,
+           voice: dict[str, Any], engine: Any, urng: np.random.Generator
+           ) -> tuple[Any, Any, dict[str, Any]]:
+    """Synthesise one sentence with the speaker's engine; returns (utterance, the exact
+    parameters, extra metadata). Both engines draw one seed from ``urng`` (Piper does not
+    use it) so that the draws after it stay in step."""
+    tts_seed = int(urng.integers(2**31 - 1))
+    if engine is not None:  # Piper: rate by length_scale, loudness by gain
+        if plan.voices == "utterance":
+            voice = _piper_voice(plan.rng(3, k, j), plan.piper)
+        p = plan.piper.PiperParams(
+            length_scale=round(voice["length_scale"] / cond.rate, 6),
+            noise_scale=voice["noise_scale"], noise_w_scale=voice["noise_w_scale"],
+            shift=voice["shift"], gain=voice["gain"])
+        utt = engine.synthesize(text, p, loudness_db=cond.loudness_db)
+        return utt, p, {"engine": "piper", "loudness_db": round(cond.loudness_db, 6)}
     if plan.voices == "utterance":  # own generator: the other draws stay as they are
         voice = _voice_for(plan.rng(3, k, j), plan.voice_names)
     params = plan.tts.VoiceParams(
@@ -268,8 +318,23 @@ def _synth_utterance(tmp: Path, plan: _Plan, k: int, j: int, sid: str, subject: 
         rate_wpm=int(round(BASE_RATE_WPM * cond.rate)), pitch=voice["pitch"],
         pitch_range=voice["pitch_range"],
         volume=int(round(BASE_VOLUME * 10 ** (cond.loudness_db / 20.0))))
-    espeak_seed = int(urng.integers(2**31 - 1))
-    utt = plan.tts.synthesize(text, params, seed=espeak_seed)
+    utt = plan.tts.synthesize(text, params, seed=tts_seed)
+    extra = {} if plan.engines == "espeak" else {"engine": "espeak"}
+    return utt, params, {**extra, "espeak_seed": tts_seed}
+
+
+def _synth_utterance(tmp: Path, plan: _Plan, k: int, j: int, sid: str, subject: str,
+                     split: str, text: str, style: SpeakerStyle, voice: dict[str, Any],
+                     engine: Any = None) -> tuple[np.ndarray, dict[str, Any]]:
+    """Sentence ``j`` of speaker ``k``: condition, speech, rig curves, (augmented) audio.
+
+    Writes its wav and phoneme JSON; returns (coefficients (T, K) float32, its metadata).
+    Draws from the utterance's generator in this order: condition, espeak seed,
+    articulation, augmentation. ``engine``: the speaker's Piper engine, None for espeak.
+    """
+    urng = plan.rng(2, k, j)
+    cond = sample_condition(urng)
+    utt, params, extra = _speak(plan, k, j, text, cond, voice, engine, urng)
     coeffs = articulate(utt.phonemes, style, cond, fps=plan.fps, duration_s=utt.duration_s,
                         rng=urng, face_model=plan.fm32)
     audio, applied = utt.audio, None
@@ -279,7 +344,7 @@ def _synth_utterance(tmp: Path, plan: _Plan, k: int, j: int, sid: str, subject: 
     L.write_json(tmp / L.PHONEMES_DIR / f"{sid}.json", _phones_json(utt))
     meta = _utterance_meta(subject, j, plan.sentences, split, text, cond, params,
                            coeffs.shape[0], utt.duration_s, applied)
-    meta["espeak_seed"] = espeak_seed
+    meta.update(extra)
     return coeffs, meta
 
 
