@@ -65,6 +65,27 @@ def reconstruction_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None
     return (err * m).sum() / m.sum().clamp(min=1.0)
 
 
+def lip_gap_loss(pred: Tensor, target: Tensor, pairs: Tensor, mask: Tensor | None = None,
+                 motion_scale: float = 1.0) -> Tensor:
+    """Squared error of the lip opening: for each (upper, lower) inner-lip vertex pair the
+    vector m[upper] − m[lower] (motion, so the template's own opening cancels).
+
+    A closure moves a few lip vertices by a few mm for a few frames, which L_rec averages
+    over 3V coordinates and all frames; this term measures exactly that opening.
+
+    Args:
+        pred, target: (B, T, V, 3) motion, data units. pairs: (P, 2) long vertex indices.
+        mask: (B, T) bool valid frames. motion_scale: data units per normalised unit.
+    Returns:
+        scalar: mean over valid frames, pairs and x/y/z of ((ĝ − g) / scale)².
+    """
+    m = _frame_mask(mask, pred)
+    up, lo = pairs[:, 0].to(pred.device), pairs[:, 1].to(pred.device)
+    d = (pred[:, :, up] - pred[:, :, lo]) - (target[:, :, up] - target[:, :, lo])
+    err = d.div(motion_scale).square().mean((-1, -2))                          # (B, T)
+    return (err * m).sum() / m.sum().clamp(min=1.0)
+
+
 def trend_loss(pred: Tensor, target: Tensor, mask: Tensor | None = None,
                motion_scale: float = 1.0, orders: int = 5) -> Tensor:
     """L_tre (eq. 8): differences at intervals r = 1 … R, R = ``orders`` (paper: 5).
@@ -201,6 +222,9 @@ class StyleSpeakerLoss:
         centre_momentum: β of the centre update μ_k ← (1 − β) μ_k + β · mean(S_r of k).
         detach_target_style: stop the gradient into S_g in ‖Ŝ_g − S_g‖² (default False:
             S_g is trained by this term, see ``docs/training.md``).
+        lip_gap: λ of the lip-gap term (not in the paper; 0 = off): the squared error of the
+            upper-minus-lower inner-lip vectors (:func:`lip_gap_loss`), which weighs a lip
+            closure as much as the whole face's L_rec does (``docs/training.md``).
     """
 
     rec: float = 1.0
@@ -213,10 +237,11 @@ class StyleSpeakerLoss:
     lcon_lambda: float = 0.5
     centre_momentum: float = 0.1
     detach_target_style: bool = False
+    lip_gap: float = 0.0
 
     def validate(self) -> None:
         """Raise ValueError on impossible values."""
-        if min(self.rec, self.style, self.trend, self.lcon) < 0:
+        if min(self.rec, self.style, self.trend, self.lcon, self.lip_gap) < 0:
             raise ValueError("loss weights must be >= 0")
         if self.trend_orders < 1:
             raise ValueError("loss.trend_orders must be >= 1")
@@ -242,10 +267,14 @@ class StyleSpeakerCriterion(nn.Module):
     """
 
     def __init__(self, weights: StyleSpeakerLoss, d_a: int, d_m: int, num_speakers: int,
-                 d_s: int, seed: int = 0) -> None:
+                 d_s: int, seed: int = 0, lip_pairs: Tensor | None = None) -> None:
         super().__init__()
         weights.validate()
         self.weights = weights
+        if weights.lip_gap > 0 and lip_pairs is None:
+            raise ValueError("loss.lip_gap needs the face model's inner-lip vertex pairs")
+        # a plain attribute, not a buffer: it is fixed by the face model, not training state
+        self.lip_pairs = lip_pairs
         bound = 1.0 / d_m ** 0.5
         self.projection = nn.Parameter(torch.empty(d_a, d_m).uniform_(-bound, bound))
         self.register_buffer("centres", initial_centres(num_speakers, d_s, seed))
@@ -260,7 +289,7 @@ class StyleSpeakerCriterion(nn.Module):
             target_motion: (B, T, V, 3) ground truth, data units.
             speaker_ids: (B,) long one-hot indices. motion_scale: ``mesh.motion_scale``.
         Returns:
-            (total, terms): terms has ``rec``, ``style`` (= ``style_pred`` + ``style_centre``),
+            (total, terms): terms has ``rec``, ``lip_gap`` (0 when off), ``style`` (= ``style_pred`` + ``style_centre``),
             ``trend``, ``lcon`` (= ``lcon_contrast`` + ``lcon_l1``), unweighted, detached
             except ``total``.
         """
@@ -277,7 +306,11 @@ class StyleSpeakerCriterion(nn.Module):
             w.lcon_temperature, w.lcon_lambda)
         total = (w.rec * rec + w.style * (s_pred + s_centre) + w.trend * tre
                  + w.lcon * (contrast + l1))
-        terms = {"rec": rec, "trend": tre, "style": s_pred + s_centre, "style_pred": s_pred,
+        gap = torch.zeros((), dtype=rec.dtype, device=rec.device)
+        if w.lip_gap > 0:
+            gap = lip_gap_loss(pred, target_motion, self.lip_pairs, mask, motion_scale)
+            total = total + w.lip_gap * gap
+        terms = {"rec": rec, "lip_gap": gap, "trend": tre, "style": s_pred + s_centre, "style_pred": s_pred,
                  "style_centre": s_centre, "lcon": contrast + l1, "lcon_contrast": contrast,
                  "lcon_l1": l1}
         return total, {k: v.detach() for k, v in terms.items()}
@@ -308,5 +341,5 @@ class StyleSpeakerCriterion(nn.Module):
         self.centres[present] = (1.0 - beta) * self.centres[present] + beta * means
 
 
-__all__ = ["StyleSpeakerCriterion", "StyleSpeakerLoss", "initial_centres",
+__all__ = ["StyleSpeakerCriterion", "StyleSpeakerLoss", "initial_centres", "lip_gap_loss",
            "local_contrastive_loss", "reconstruction_loss", "style_loss", "trend_loss"]

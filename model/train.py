@@ -441,6 +441,25 @@ def _lip_indices(index: DatasetIndex) -> tuple[np.ndarray | None, str]:
     return None, "all vertices"
 
 
+def _lip_pairs(index: DatasetIndex) -> Tensor:
+    """(P, 2) long (upper, lower) inner-lip vertex pairs of the default face model, each
+    upper inner-lip vertex with the lower one nearest in template x (``loss.lip_gap``).
+
+    Raises:
+        InputError: the data are not of the default face model (no lip contours known).
+    """
+    from ..reconstruction.face_model import MODEL_ID, build_face_model_arrays
+    if _face_model_id(index) != MODEL_ID:
+        raise InputError(index.root, "loss.lip_gap needs data of the default face model "
+                                     f"({MODEL_ID}), whose inner-lip contours are known")
+    fm = build_face_model_arrays()
+    inner, x = fm.regions["inner_lips"], fm.template[:, 0]
+    upper = np.intersect1d(inner, fm.regions["upper_lip"])
+    lower = np.intersect1d(inner, fm.regions["lower_lip"])
+    pairs = [(u, lower[np.argmin(np.abs(x[lower] - x[u]))]) for u in upper]
+    return torch.tensor(pairs, dtype=torch.long)
+
+
 def _face_model_id(index: DatasetIndex) -> str:
     fm = (index.metadata or {}).get("face_model")
     if isinstance(fm, dict) and isinstance(fm.get("id"), str):
@@ -573,7 +592,7 @@ def _lve_sum(pred: Tensor, target: Tensor, mask: Tensor, lip: Tensor | None) -> 
 
 
 _LOSS_KEYS = ("total", "rec", "trend", "style", "style_pred", "style_centre", "lcon",
-              "lcon_contrast", "lcon_l1")
+              "lcon_contrast", "lcon_l1", "lip_gap")
 """The loss terms summed over an epoch (``train_<key>`` means in the epoch record)."""
 
 
@@ -754,7 +773,8 @@ class Trainer:
         self.model = StyleSpeaker(self.mcfg)
         self.criterion = StyleSpeakerCriterion(
             cfg.loss, self.model.audio_encoder.output_dim, self.mcfg.decoder.d_model,
-            len(self.data.speakers), self.mcfg.style.d_s, seed=cfg.seed)
+            len(self.data.speakers), self.mcfg.style.d_s, seed=cfg.seed,
+            lip_pairs=_lip_pairs(self.data.index) if cfg.loss.lip_gap > 0 else None)
         self.module = _TrainModule(self.model, self.criterion).to(dev)
         self.opt = torch.optim.Adam(self.module.parameters(), lr=cfg.lr)
         self.net: nn.Module = self.module          # the DDP wrapper once fit() starts

@@ -246,3 +246,22 @@ def test_criterion_on_network_output() -> None:
     assert model.speaking_extractor.head[-1].weight.grad is not None   # S_g is trained by L_s
     with pytest.raises(ValueError):
         Lo.StyleSpeakerLoss(trend_orders=0).validate()
+
+
+def test_lip_gap_loss_measures_the_opening_only() -> None:
+    from stylespeaker.model.losses import lip_gap_loss
+
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(2, 5, 6, 3, generator=g)
+    pairs = torch.tensor([[0, 1], [2, 3]])
+    assert float(lip_gap_loss(target, target, pairs)) == 0.0
+    moved = target + torch.tensor([0.3, -0.2, 0.1])        # the whole mouth moves: no change
+    assert float(lip_gap_loss(moved, target, pairs)) < 1e-12
+    opened = target.clone()
+    opened[:, 2:4, 0, 1] += 0.5                             # the lips part on frames 2-3
+    full = float(lip_gap_loss(opened, target, pairs))
+    assert abs(full - 0.25 / 3 / 2 * 2 / 5) < 1e-6          # 4 of 10 frames, 1 of 2 pairs, y
+    mask = torch.zeros(2, 5, dtype=torch.bool)
+    mask[:, :2] = True                                      # padding is ignored
+    assert float(lip_gap_loss(opened, target, pairs, mask)) == 0.0
+    assert abs(float(lip_gap_loss(opened, target, pairs, motion_scale=0.5)) - 4 * full) < 1e-6

@@ -216,3 +216,19 @@ def test_windowed_inference_encodes_the_audio_once(small_corpus: Path, tmp_path:
     assert calls == [len(audio)] * 2 and many.shape == one.shape
     # a window's motion is the whole pass's motion there, up to the cross-fades
     np.testing.assert_allclose(many[:20], one[:20], atol=1e-5)
+
+
+def test_lip_gap_term_trains_and_is_logged(small_corpus: Path, tmp_path: Path) -> None:
+    from stylespeaker.model.datasets import open_dataset as od
+    from stylespeaker.model.train import _lip_pairs
+
+    pairs = _lip_pairs(od(small_corpus))
+    assert pairs.shape[1] == 2 and (13, 14) in [tuple(p) for p in pairs.tolist()]
+    over = {**TINY_TRAIN, "loss": {"lip_gap": 1.0}}
+    train(small_corpus, tmp_path / "run", TrainConfig.from_dict(over), device="cpu")
+    log = [json.loads(x) for x in (tmp_path / "run" / "train_log.jsonl").read_text().split("\n")
+           if x]
+    epoch = next(r for r in log if r["event"] == "epoch")
+    assert epoch["train_lip_gap"] > 0
+    with pytest.raises(ConfigError, match="loss weights"):
+        TrainConfig.from_dict({"loss": {"lip_gap": -1.0}})
