@@ -5,10 +5,12 @@
    +x, -x, +y or -y. MediaPipe finds an in-plane roll of 90° or 180° itself, so one "up" per
    view is enough.
 2. **Landmarks**: the front end's MediaPipe face mesh (:class:`~..reconstruction.landmarks.
-   FaceLandmarker`, 478 points, mirror-averaged) runs on each render.
+   FaceLandmarker`, 478 points, mirror-averaged) runs on each render, in IMAGE mode
+   (``static=True``): no tracking state, so the same render always gives the same points.
 3. **Lifting**: each 2D landmark is cast onto the target's surface along the view direction
-   (:func:`cast_rays`: orthographic rays, an exact numpy ray/triangle test over the candidate
-   triangles of a 2D grid — no open3d, see ``docs/retarget.md``).
+   (:func:`cast_rays`: orthographic rays; open3d's ``RaycastingScene`` when the optional
+   ``open3d`` extra is installed, else an exact numpy ray/triangle test over the candidate
+   triangles of a 2D grid; see ``docs/retarget.md``).
 4. **Choice**: MediaPipe point *i* is face-model vertex *i* (same topology), so a similarity
    fit of the face model onto the lifted points scores each view (RMS residual ÷ face
    height); the best un-mirrored view wins, and its axis goes into ``retarget.json``.
@@ -18,6 +20,9 @@ Coordinates: target units throughout; images are pixels (x right, y down).
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -37,6 +42,10 @@ MIN_HIT = 0.5          # fraction of the 468 points that must land on the surfac
 GOOD_FIT_RMS = 0.03    # a view this good ends the search (the face is found; skip the rest)
 TRIM = 2.5             # robust fit: points beyond this × the median residual are outliers
 N_FACE = 468           # MediaPipe points that are face-model vertices (the rest are irises)
+FRONTAL_SKIP_DEG = 5.0  # a coarse view this close to frontal and upright needs no second look
+RAYS_ENV = "STYLESPEAKER_RAYS"
+"""Environment variable choosing :func:`cast_rays`'s ``"auto"`` backend: ``numpy``, ``open3d``
+or unset/``auto`` (open3d when installed)."""
 
 
 @dataclass
@@ -104,9 +113,57 @@ def _pixels_to_view(xy: np.ndarray, view: _View) -> np.ndarray:
                      view.center[1] - (xy[:, 1] - RENDER_SIZE / 2) / s], axis=1)
 
 
-def cast_rays(p: np.ndarray, faces: np.ndarray, xy: np.ndarray
+def cast_rays(p: np.ndarray, faces: np.ndarray, xy: np.ndarray, backend: str = "auto"
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest hits of rays along -z (from +z) through the points ``xy``.
+
+    ``backend``: ``"open3d"`` (:func:`cast_rays_open3d`, the optional extra), ``"numpy"``
+    (:func:`cast_rays_numpy`) or ``"auto"``: ``$STYLESPEAKER_RAYS`` if set, else open3d
+    when it is installed, else numpy. Both
+    are exact and agree (``tests/test_retarget_auto.py``). Arguments and returns: those of
+    :func:`cast_rays_numpy`.
+    """
+    if backend == "auto":
+        backend = os.environ.get(RAYS_ENV, "auto") or "auto"
+    if backend == "auto":
+        backend = "open3d" if has_open3d() else "numpy"
+    if backend == "open3d":
+        return cast_rays_open3d(p, faces, xy)
+    if backend != "numpy":
+        raise ValueError(f"backend must be auto, numpy or open3d, got {backend!r}")
+    return cast_rays_numpy(p, faces, xy)
+
+
+@functools.lru_cache(maxsize=1)
+def has_open3d() -> bool:
+    """Whether open3d (the ``open3d`` extra) is installed (checked without importing it)."""
+    return importlib.util.find_spec("open3d") is not None
+
+
+def cast_rays_open3d(p: np.ndarray, faces: np.ndarray, xy: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`cast_rays_numpy` by open3d's ``RaycastingScene`` (Embree BVH, float32: the
+    view-frame vertices are normalised to a unit diagonal, so float32 is ~1e-7 of the mesh).
+    The first call imports open3d (~1-2.5 s); a scene is built per call (per view)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(p, np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(faces, np.uint32)))
+    top = float(p[:, 2].max()) + 1.0
+    rays = np.zeros((len(xy), 6), np.float32)
+    rays[:, :2], rays[:, 2], rays[:, 5] = xy, top, -1.0
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    hit = np.isfinite(ans["t_hit"].numpy())
+    tri = np.where(hit, ans["primitive_ids"].numpy().astype(np.int64), -1)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)  # weights of corners 1 and 2
+    bary = np.where(hit[:, None], np.c_[1 - uv.sum(1), uv], 0.0)
+    return hit, tri, bary
+
+
+def cast_rays_numpy(p: np.ndarray, faces: np.ndarray, xy: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest hits of rays along -z (from +z) through the points ``xy`` (numpy only).
 
     An exact ray/triangle test (2D barycentric inside test, then depth) over the triangles
     whose 2D bounding boxes overlap the ray's cell of a uniform grid (cells twice the median
@@ -216,7 +273,6 @@ def _try_view(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray, nam
               rot: np.ndarray, landmarker: object) -> tuple[str, AutoLandmarks | None, _Fit | None]:
     """Render one view, find the face, lift it: (a note for the report, the result, its fit)."""
     img, view = _render(vertices, faces, rot)
-    landmarker.reset()  # type: ignore[attr-defined]
     found, _ = landmarker.process(img)  # type: ignore[attr-defined]
     if not found:
         return f"{name}: no face", None, None
@@ -257,7 +313,7 @@ def find_face(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray,
     f = np.asarray(faces, np.int64)
     notes: list[str] = []
     best: tuple[AutoLandmarks, _Fit] | None = None
-    with FaceLandmarker() as lmk:
+    with FaceLandmarker(static=True) as lmk:  # IMAGE mode: views never see each other
         for name, fwd, up in VIEWS:
             note, res, fit = _try_view(v, f, template, name, view_rotation(fwd, up), lmk)
             notes.append(note)
@@ -270,14 +326,27 @@ def find_face(vertices: np.ndarray, faces: np.ndarray, template: np.ndarray,
             raise InputError(path, f"no face found in renders of the mesh seen from {tried} "
                                    f"({'; '.join(notes)}): pass --landmarks FILE with the "
                                    "target vertices of the documented face points")
-        # a second look straight at the face (turned by the fit's rotation): MediaPipe is at
-        # its best on a frontal, upright face, and fewer of its points are hidden
         coarse, fit = best
-        note, res, _ = _try_view(v, f, template, "frontal", fit.rotation.T, lmk)
+        note, res = _second_look(v, f, template, coarse, fit, lmk)
     notes.append(note)
     out = res if res is not None and res.fit_rms_rel <= coarse.fit_rms_rel * 1.5 else coarse
     out.axis, out.views, out.direction = coarse.axis, notes, fit.rotation[:, 2].copy()
     return out
 
 
-__all__ = ["VIEWS", "AutoLandmarks", "cast_rays", "find_face", "view_rotation"]
+def _second_look(v: np.ndarray, f: np.ndarray, template: np.ndarray, coarse: AutoLandmarks,
+                 fit: _Fit, lmk: object) -> tuple[str, AutoLandmarks | None]:
+    """A second look straight at the face (turned by the fit's rotation): MediaPipe is at
+    its best on a frontal, upright face, and fewer of its points are hidden. Skipped when the
+    coarse view already looks at the face within :data:`FRONTAL_SKIP_DEG` (forward and up):
+    its render would be the same image (saves a render and a MediaPipe pass)."""
+    _, fwd, up = next(x for x in VIEWS if x[0] == coarse.axis)
+    cos = np.cos(np.radians(FRONTAL_SKIP_DEG))
+    if fit.rotation[:, 2] @ fwd >= cos and fit.rotation[:, 1] @ up >= cos:
+        return f"frontal: skipped ({coarse.axis} is within {FRONTAL_SKIP_DEG:g}° of it)", None
+    note, res, _ = _try_view(v, f, template, "frontal", fit.rotation.T, lmk)
+    return note, res
+
+
+__all__ = ["VIEWS", "AutoLandmarks", "cast_rays", "cast_rays_numpy", "cast_rays_open3d",
+           "find_face", "has_open3d", "view_rotation"]

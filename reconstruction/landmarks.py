@@ -184,6 +184,12 @@ class FaceLandmarker:
             landmarks have a left/right-asymmetric, pose-dependent bias that the mean partly
             cancels (closed loop: lip landmark error 53 → 48 %, fitted gap r 0.941 → 0.958);
             a face the mirror pass misses keeps the single-pass landmarks.
+        static: still images, not a video (MediaPipe's IMAGE mode, ``static_image_mode``):
+            every frame is detected afresh and faces are counted on every frame, so a
+            frame's landmarks never depend on the frames before it. In tracking mode the
+            same image processed twice gives landmarks ~3 px apart (the second pass starts
+            from the first one's face box); the retargeting search renders unrelated views
+            and needs the same answer for the same render.
 
     Call :meth:`reset` between videos (``track_landmarks`` does) so that tracking state never
     crosses from one video into the next. Close it (or use ``with``) to free the graphs.
@@ -191,7 +197,7 @@ class FaceLandmarker:
 
     def __init__(self, max_faces: int = 2, min_detection_confidence: float = 0.5,
                  min_tracking_confidence: float = 0.5, check_every: int = 10,
-                 quiet: bool = True, mirror: bool = True) -> None:
+                 quiet: bool = True, mirror: bool = True, static: bool = False) -> None:
         if max_faces < 2:
             raise ValueError(f"max_faces must be >= 2, got {max_faces}")
         import mediapipe as mp  # lazy: heavy import, only needed when landmarks are wanted
@@ -200,7 +206,8 @@ class FaceLandmarker:
         self._fm = mp.solutions.face_mesh
         self._fd = mp.solutions.face_detection
         self.max_faces = max_faces
-        self.check_every = max(1, int(check_every))
+        self.static = bool(static)
+        self.check_every = 1 if self.static else max(1, int(check_every))
         self._conf = (min_detection_confidence, min_tracking_confidence)
         self._multi: Any = None
         self.mirror = bool(mirror)
@@ -241,7 +248,8 @@ class FaceLandmarker:
         return res
 
     def _make_mesh(self, n: int) -> Any:
-        mesh = self._fm.FaceMesh(static_image_mode=False, max_num_faces=n, refine_landmarks=True,
+        mesh = self._fm.FaceMesh(static_image_mode=self.static, max_num_faces=n,
+                                 refine_landmarks=True,
                                  min_detection_confidence=self._conf[0],
                                  min_tracking_confidence=self._conf[1])
         _settle(mesh)
@@ -393,6 +401,8 @@ class FaceLandmarker:
         frame = np.ascontiguousarray(frame)  # no copy for decoder output
         h, w = frame.shape[:2]
         n_counted = -1
+        if self.static:
+            self._multi_mode = False  # decided per image: nothing carries over
         if not self._multi_mode and self._frame % self.check_every == 0:
             det = self._run(self._counter, frame).detections
             n_counted = len(det) if det else 0

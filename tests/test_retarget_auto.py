@@ -70,7 +70,8 @@ def test_bars_on_an_automatic_run(fm, source, kind):  # noqa: F811
 
 def test_face_along_x_is_found_and_reported(fm, tmp_path):  # noqa: F811
     """A head whose face points along +x (turned 90° about y): the +z and -z views find no
-    face, the +x view does; the axis used is in retarget.json."""
+    face, the +x view does; the axis used is in retarget.json (and, the face being exactly
+    along +x, the frontal second look is skipped)."""
     head = _build(fm, "head")[0]
     turn = Rotation.from_euler("y", 90, degrees=True).as_matrix() @ ROT.T  # ROT undone first
     target = RT.TargetMesh(head.vertices @ turn.T, head.faces)
@@ -78,6 +79,7 @@ def test_face_along_x_is_found_and_reported(fm, tmp_path):  # noqa: F811
     rep = json.loads(RT.write_report(plan.report, tmp_path / "retarget.json").read_text())
     assert rep["axis"] == "+x" and rep["method"] == "auto"
     assert [n.split(":")[0] for n in rep["views"]][:3] == ["+z", "-z", "+x"]
+    assert rep["views"][-1].startswith("frontal: skipped")  # +x already looks straight at it
     assert rep["closest_rms_rel"] < 0.01 and rep["face_coverage"] > 0.95
 
 
@@ -120,3 +122,36 @@ def test_mesh_warnings_for_degenerate_and_non_manifold(tmp_path: Path):
     assert RT.mesh_warnings(ball.vertices, ball.faces) == ()
     with pytest.raises(InputError, match="all 1 triangles have zero area"):
         RT.mesh_warnings(v, np.array([[0, 1, 5]]))
+
+
+def test_same_render_gives_the_same_points_whatever_came_before(fm):  # noqa: F811
+    """The search's landmarker runs in IMAGE mode: a view's points do not depend on the views
+    tried before it (in tracking mode the same render twice differs by ~3 px)."""
+    from stylespeaker.reconstruction.landmarks import FaceLandmarker
+
+    head = _build(fm, "head")[0]
+    front = A._render(head.vertices, head.faces, A.view_rotation((0, 0, 1), (0, 1, 0)))[0]
+    side = A._render(head.vertices, head.faces, A.view_rotation((1, 0, 0), (0, 1, 0)))[0]
+    with FaceLandmarker(static=True) as lmk:
+        first = lmk.process(front)[0]
+        lmk.process(side)
+        again = lmk.process(front)[0]
+    assert len(first) == 1 and np.array_equal(first[0], again[0])
+
+
+def test_open3d_and_numpy_casters_agree(fm):  # noqa: F811
+    """With the optional open3d extra, RaycastingScene finds the same triangles and points as
+    the numpy grid caster (468 rays on the head seen from +z, plus rays that miss)."""
+    pytest.importorskip("open3d")
+    head = _build(fm, "head")[0]
+    p = head.vertices - head.vertices.mean(0)
+    rng = np.random.default_rng(0)
+    lo, hi = p[:, :2].min(0), p[:, :2].max(0)
+    xy = np.concatenate([lo + rng.random((468, 2)) * (hi - lo), [hi + 1.0, lo - 1.0]])
+    h_np, t_np, b_np = A.cast_rays(p, head.faces, xy, backend="numpy")
+    h_o3, t_o3, b_o3 = A.cast_rays(p, head.faces, xy, backend="open3d")
+    assert h_np.sum() > 300 and not h_np[-2:].any()
+    assert np.array_equal(h_np, h_o3)
+    pt_np = (p[head.faces[t_np[h_np]]] * b_np[h_np, :, None]).sum(1)
+    pt_o3 = (p[head.faces[t_o3[h_o3]]] * b_o3[h_o3, :, None]).sum(1)
+    assert np.abs(pt_np - pt_o3).max() < 1e-5 * np.ptp(p)
