@@ -77,8 +77,10 @@ def test_compensation_closes_the_bilabial(fm):
     out, info = GC.compensate_closures(v, t, phones, FPS)
     after = lc.closure_scores(GC.opening_mm(out, t), phones, FPS)
     assert after["closure_abs"] == 1.0 and after["bilabial_min_mm"][0] <= lc.CLOSED_MM
-    assert info["bilabials"] == 1 and info["max_closure_mm"] == pytest.approx(3.0, abs=0.05)
-    assert info["min_after_mm"][0] == pytest.approx(0.0, abs=1e-3)
+    target = GC.ClosureCompensation().target_mm                  # the face model's lip press
+    assert info["bilabials"] == 1
+    assert info["max_closure_mm"] == pytest.approx(3.0 - target, abs=0.05)
+    assert info["min_after_mm"][0] == pytest.approx(target, abs=1e-3)
     # held frames 26..31 (phone ± 1 frame); the 60 ms ramp reaches one frame further
     changed = np.flatnonzero(np.any(out != v, axis=(1, 2)))
     assert changed.tolist() == list(range(25, 33)) and info["frames_touched"] == 8
@@ -97,7 +99,8 @@ def test_compensation_leaves_other_clips_alone(fm):
     assert out.tobytes() == v.tobytes() and info["bilabials"] == 0
     already = v.copy()
     already[:] = t                                               # lips at rest: o = 0
-    out, info = GC.compensate_closures(already, t, [_ph("M", 0.9, 1.0)], FPS)
+    at_rest = GC.ClosureCompensation(target_mm=0.0)              # already at the target
+    out, info = GC.compensate_closures(already, t, [_ph("M", 0.9, 1.0)], FPS, at_rest)
     assert out.tobytes() == already.tobytes() and info["frames_touched"] == 0
     off = GC.ClosureCompensation(enabled=False)
     out, info = GC.compensate_closures(v, t, [_ph("P", 0.9, 1.0)], FPS, off)
@@ -181,7 +184,7 @@ def test_corpus_from_grid_end_to_end(tmp_path, device):
     assert utt[f"grid_s1_{ids[0]}"]["reconstruction"] == "front end"
     summary = meta["compensation"]["train_summary"]
     assert summary["clips"] == 1 and summary["closed_after"] == 1.0
-    assert meta["compensation"]["parameters"]["target_mm"] == 0.0
+    assert meta["compensation"]["parameters"]["target_mm"] == -0.7
     s = ix.load(next(q for q in ix if q.split == "train"))
     assert s.vertices.shape[1:] == (468, 3)
     assert len(s.audio) == round(s.info.frames / FPS * 16000)

@@ -59,13 +59,16 @@ class ClosureCompensation:
     """Parameters of :func:`compensate_closures`.
 
     Attributes:
-        target_mm: inner-lip opening (mm, 0 = rest pose) to reach at each bilabial.
+        target_mm: inner-lip opening (mm, 0 = rest pose) to reach at each bilabial. −0.7:
+            the lip press the face model's own articulation makes at /p b m/ (synthetic
+            corpus: median min o −0.70 mm, p5 −0.87 mm), so that both corpora teach one
+            closure; with 0 a model averaging over timing never got below ~1 mm.
         ramp_s: raised-cosine ease-in/out (s) on each side of the held span.
         pad_frames: frames held on each side of the phone (the benchmark's ± 1 frame).
         enabled: False → the corpus is the front end's output as is.
     """
 
-    target_mm: float = 0.0
+    target_mm: float = -0.7
     ramp_s: float = 0.06
     pad_frames: int = 1
     enabled: bool = True
