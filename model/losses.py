@@ -289,9 +289,9 @@ class StyleSpeakerCriterion(nn.Module):
             target_motion: (B, T, V, 3) ground truth, data units.
             speaker_ids: (B,) long one-hot indices. motion_scale: ``mesh.motion_scale``.
         Returns:
-            (total, terms): terms has ``rec``, ``lip_gap`` (0 when off), ``style`` (= ``style_pred`` + ``style_centre``),
-            ``trend``, ``lcon`` (= ``lcon_contrast`` + ``lcon_l1``), unweighted, detached
-            except ``total``.
+            (total, terms): terms has ``rec``, ``lip_gap`` (0 when off), ``style``
+            (= ``style_pred`` + ``style_centre``), ``trend``, ``lcon`` (= ``lcon_contrast``
+            + ``lcon_l1``), unweighted, detached except ``total``.
         """
         w = self.weights
         mask, pred = out.frame_mask, out.displacement
@@ -310,9 +310,9 @@ class StyleSpeakerCriterion(nn.Module):
         if w.lip_gap > 0:
             gap = lip_gap_loss(pred, target_motion, self.lip_pairs, mask, motion_scale)
             total = total + w.lip_gap * gap
-        terms = {"rec": rec, "lip_gap": gap, "trend": tre, "style": s_pred + s_centre, "style_pred": s_pred,
-                 "style_centre": s_centre, "lcon": contrast + l1, "lcon_contrast": contrast,
-                 "lcon_l1": l1}
+        terms = {"rec": rec, "lip_gap": gap, "trend": tre, "style": s_pred + s_centre,
+                 "style_pred": s_pred, "style_centre": s_centre, "lcon": contrast + l1,
+                 "lcon_contrast": contrast, "lcon_l1": l1}
         return total, {k: v.detach() for k, v in terms.items()}
 
     @torch.no_grad()
