@@ -315,6 +315,35 @@ def train(
         typer.echo(f"best checkpoint: {best}")
 
 
+@app.command("train-closure", epilog="Example:\n\n  stylespeaker train-closure runs/default/best "
+             "data/synth data/grid_s1 -o runs/default/closure")
+@cli_errors
+def train_closure_cmd(
+    checkpoint: Annotated[Path, typer.Argument(help="A checkpoint with a frozen audio encoder "
+                                               "(audio.kind whisper).")],
+    data_dir: Annotated[list[Path], typer.Argument(help="Corpora with phone timings "
+                                                   "(phonemes/): corpus synth, corpus grid.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="The new checkpoint "
+                                         "directory (the input's weights + the detector).")],
+    epochs: Annotated[int, typer.Option("--epochs", min=1, help="Passes over the "
+                                        "sequences.")] = 8,
+    feature_cache: Annotated[Path | None, typer.Option(
+        "--feature-cache", help="Folder of cached frozen features (default: beside -o; a "
+                                "training run's OUT/features can be reused).")] = None,
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Add a bilabial closure detector to a checkpoint (docs/training.md): the lips then close
+    at the /p b m/ it hears."""
+    from stylespeaker.model.closure import ClosureTrainConfig, train_closure
+
+    out = train_closure(checkpoint, list(data_dir), output, ClosureTrainConfig(epochs=epochs),
+                        feature_cache=feature_cache, force=force,
+                        log=None if quiet else typer.echo)
+    if not quiet:
+        typer.echo(f"checkpoint with closure detector: {out}")
+
+
 @app.command(epilog="Examples:\n\n  stylespeaker evaluate data/synth --split test-b\n\n"
              "  stylespeaker evaluate data/synth --checkpoint runs/default/best --json "
              "-o metrics.json")

@@ -184,6 +184,29 @@ class InferenceConfig:
 
 
 @dataclass
+class ClosureConfig:
+    """Bilabial closure detector (``model/closure.py``): a small head on the audio encoder's
+    frozen features that says which frames are /p b m/; at inference the lips are closed to
+    ``target_mm`` there with the face model's lip-closing field.
+
+    Attributes:
+        enabled: the network has the detector (trained by ``train_closure``).
+        threshold: probability above which a frame counts as a bilabial.
+        target_mm: inner-lip opening (mm, relative to the template) to close to at a detected
+            bilabial (−0.7: the face model's own lip press, as in the synthetic articulation).
+        ramp_s: raised-cosine ease in and out around each detected span (seconds).
+        hidden: channels of the detector's convolutions. kernel: their width (frames).
+    """
+
+    enabled: bool = False
+    threshold: float = 0.5
+    target_mm: float = -0.7
+    ramp_s: float = 0.06
+    hidden: int = 64
+    kernel: int = 5
+
+
+@dataclass
 class ModelConfig:
     """The whole network: ``audio``, ``decoder``, ``style``, ``mesh`` sections, and how it is
     run at inference (``inference``)."""
@@ -193,6 +216,7 @@ class ModelConfig:
     style: StyleConfig = field(default_factory=StyleConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
     inference: InferenceConfig = field(default_factory=InferenceConfig)
+    closure: ClosureConfig = field(default_factory=ClosureConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready nested dict of every field (round-trips through :meth:`from_dict`).
@@ -203,6 +227,8 @@ class ModelConfig:
         d = dataclasses.asdict(self)
         if self.inference == InferenceConfig():
             del d["inference"]
+        if self.closure == ClosureConfig():    # likewise: no detector, no section
+            del d["closure"]
         return d
 
     @classmethod
@@ -260,6 +286,13 @@ class ModelConfig:
              and inf.reference_frames >= 1,
              "inference.window_s > 0, 0 <= inference.overlap_s < inference.window_s and "
              "inference.reference_frames >= 1"),
+            (not self.closure.enabled or a.kind == "whisper",
+             "closure.enabled needs an audio encoder with a frozen stage (audio.kind "
+             "'whisper')"),
+            (0.0 < self.closure.threshold < 1.0 and self.closure.ramp_s >= 0
+             and self.closure.hidden >= 1 and self.closure.kernel % 2 == 1,
+             "closure.threshold in (0, 1), closure.ramp_s >= 0, closure.hidden >= 1 and an "
+             "odd closure.kernel"),
         ]
         for ok, problem in checks:
             if not ok:

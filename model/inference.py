@@ -144,6 +144,7 @@ class InferenceModel:
         self.settings = settings if settings is not None else InferenceSettings.of(
             network.config)
         self.checkpoint = checkpoint
+        self._closure_field: np.ndarray | None = None
 
     @classmethod
     def load(cls, checkpoint: CheckpointLike | InferenceModel,
@@ -298,7 +299,29 @@ class InferenceModel:
             wsum[a:b] += w
             report(progress, "windows", k + 1, len(spans))
         acc /= wsum.astype(np.float32)[:, None, None]
+        if frozen is not None and self.network.closure_detector is not None:
+            acc = self._close_lips(acc, frozen)
         return acc
+
+    @torch.no_grad()
+    def closure_probability(self, frozen: torch.Tensor) -> np.ndarray:
+        """(T,) P(bilabial) per frame from (1, T, F) frozen audio features (a checkpoint with
+        a closure detector, ``closure.enabled``)."""
+        det = self.network.closure_detector
+        logits = det(frozen.to(self.device))[0]
+        return torch.sigmoid(logits).double().cpu().numpy()
+
+    def _close_lips(self, motion: np.ndarray, frozen: torch.Tensor) -> np.ndarray:
+        """The detector's bilabials closed (``model/closure.py``); the default face model's
+        lip-closing field, so only checkpoints of that face model get here."""
+        from ..reconstruction.face_model import load_face_model
+        from .closure import close_lips
+        from .corpus.grid_corpus import closure_field
+
+        if self._closure_field is None:
+            self._closure_field = closure_field(load_face_model())
+        return close_lips(motion, self.closure_probability(frozen), self.fps,
+                          self.config.closure, self._closure_field)
 
 
 __all__ = ["CheckpointLike", "InferenceModel", "InferenceSettings", "crossfade_weights",

@@ -547,6 +547,12 @@ class StyleSpeaker(nn.Module):
         self.enhance = nn.Linear(2 * sc.d_s, sc.d_s)      # W_s, b_s of eq. 1
         self.infusion = StyleInfusion(sc.d_s, d, sc.primitives, sc.infusion)
         self.mesh_decoder = nn.Linear(d, V3)
+        self.closure_detector: nn.Module | None = None
+        if config.closure.enabled:  # a head on the frozen audio features (model/closure.py)
+            from .closure import ClosureDetector
+
+            self.closure_detector = ClosureDetector(self.audio_encoder.frozen_dim,
+                                                    config.closure)
         # zero-initialised output: at initialisation every frame is exactly the template
         nn.init.zeros_(self.mesh_decoder.weight)
         nn.init.zeros_(self.mesh_decoder.bias)

@@ -41,7 +41,7 @@ def real_dir() -> Path:
 # A tiny StyleSpeaker configuration: trains one epoch on the --small corpus in seconds.
 TINY_TRAIN = {
     "epochs": 1, "batch_size": 4, "max_frames": 24, "save_every_steps": 0,
-    "model": {"audio": {"n_mels": 16, "width": 16, "layers": 1},
+    "model": {"audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 1},
               "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32},
               "style": {"d_s": 8, "primitives": 4, "tcn_layers": 1, "tcn_width": 16,
                         "tcn_kernel": 3}},

@@ -298,6 +298,15 @@ def _read_clips(tmp: Path, inputs: list[_Input], subject: str, splits: dict[str,
     return out
 
 
+def phones_json(phones: Sequence[Any]) -> dict[str, Any]:
+    """``phonemes/<id>.json`` of a GRID clip: its ARPAbet phones on the motion timeline (the
+    synthetic corpus's layout with ``"alphabet": "arpabet"``; GRID aligns words, so a word's
+    phones share its span equally)."""
+    return {"alphabet": "arpabet",
+            "phonemes": [{"symbol": p.symbol, "start_s": round(p.start_s, 6),
+                          "end_s": round(p.end_s, 6)} for p in phones]}
+
+
 def _rebase_compensate(tmp: Path, clips: list[tuple[_Clip, list[Any]]], fps: float,
                        cfg: ClosureCompensation | None, field: np.ndarray) -> np.ndarray:
     """Speaker template = median of the clip templates; each clip re-based onto it, then
@@ -308,6 +317,7 @@ def _rebase_compensate(tmp: Path, clips: list[tuple[_Clip, list[Any]]], fps: flo
         rebased = c.vertices - c.template[None] + speaker_t[None]
         v, comp = compensate_closures(rebased, speaker_t, phones, fps, cfg or off, field)
         L.write_vertices(tmp / L.VERTICES_DIR / f"{c.sid}.npy", v)
+        L.write_json(tmp / L.PHONEMES_DIR / f"{c.sid}.json", phones_json(phones))
         c.info["template_offset_mm_rms"] = round(float(
             1000 * np.sqrt(np.mean(np.sum((c.template - speaker_t) ** 2, axis=1)))), 4)
         c.info["compensation"] = comp
@@ -375,8 +385,8 @@ def corpus_from_grid(grid_dir: str | os.PathLike[str], outdir: str | os.PathLike
     fm = load_face_model()
     field = closure_field(fm)
     with atomic_dir(out, force) as tmp, contextlib.ExitStack() as stack:
-        (tmp / L.WAV_DIR).mkdir()
-        (tmp / L.VERTICES_DIR).mkdir()
+        for d in (L.WAV_DIR, L.VERTICES_DIR, L.PHONEMES_DIR):
+            (tmp / d).mkdir()
         recon = _Reconstructor(cache, fps, device, fm, stack)
         clips = _read_clips(tmp, inputs, subject, splits, recon, fps, progress)
         template = _rebase_compensate(tmp, clips, fps, compensation, field)
