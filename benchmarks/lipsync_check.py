@@ -33,6 +33,8 @@ Measures, all on the inner-lip opening o(t) = [(y13 − y14)(t) − (y13 − y14
   open-vowel opening (mean o over the open-vowel frames);
 - open / closed ratio (real_speech_check's): mean o over open vowels ÷ max(mean o over
   bilabials, 0.5 mm);
+- open vowels closed (false closures): open vowels whose middle third never opens above
+  ``CLOSED_MM`` (max o over those frames ≤ 0.5 mm), of all open vowels;
 - gap r: Pearson r of the animation's inner-lip gap with the reconstruction's, and of the
   loudness envelope (RMS dB in 40 ms windows) with the reconstruction's (real_media_check);
 - lip error (held-out GRID s1): mean over frames of the max over the face model's lip
@@ -62,6 +64,10 @@ REL_CLOSED = 0.35
 BAR_CLOSURE = 0.85
 BAR_GAP_MARGIN = 0.15
 BAR_HELDOUT_GAP_R = 0.7
+MEL_HELDOUT_LIP_ERROR_MM = 4.57
+"""Held-out GRID s1 lip error of the mel checkpoint shipped before the Whisper model
+(e881735c…, measured by this script on 2026-12-16): the issue's "today", fixed here so that
+every later checkpoint is held to the same bar (25 % lower: ≤ 3.43 mm)."""
 BAR_LIP_ERROR_CUT = 0.25
 
 @dataclass(frozen=True)
@@ -115,10 +121,11 @@ def closure_scores(o: np.ndarray, phones: Sequence[Any], fps: float) -> dict[str
         bilabials, closed_abs, closed_rel (counts), closure_abs, closure_rel (rates; NaN
         without bilabials), mean_open_mm, mean_bilabial_mm, open_closed_ratio, o_p5_mm and
         o_p95_mm (percentiles of o over the clip), and bilabial_min_mm (min o over each
-        bilabial's ± 1 frame window, in order).
+        bilabial's ± 1 frame window, in order), open_vowels and open_vowels_closed (open vowels
+        whose middle third never opens above the closure threshold: false closures).
     """
     n = len(o)
-    mins, bil, opn = [], [], []
+    mins, bil, opn, vowel_mid = [], [], [], []
     for p in phones:
         sym = p.symbol.upper().rstrip("012")
         if sym in BILABIALS:
@@ -126,6 +133,10 @@ def closure_scores(o: np.ndarray, phones: Sequence[Any], fps: float) -> dict[str
             bil.append(phone_frames(p.start_s, p.end_s, fps, n))
         elif sym in OPEN_VOWELS:
             opn.append(phone_frames(p.start_s, p.end_s, fps, n))
+            # the vowel's middle third: its edges may legitimately touch a closure
+            third = (p.end_s - p.start_s) / 3
+            vowel_mid.append(float(o[phone_frames(p.start_s + third, p.end_s - third, fps,
+                                                  n)].max()))
     m_bil = float(o[np.concatenate(bil)].mean()) if bil else float("nan")
     m_open = float(o[np.concatenate(opn)].mean()) if opn else float("nan")
     closed_abs = [m <= CLOSED_MM for m in mins]
@@ -139,7 +150,8 @@ def closure_scores(o: np.ndarray, phones: Sequence[Any], fps: float) -> dict[str
             "mean_open_mm": m_open, "mean_bilabial_mm": m_bil,
             "open_closed_ratio": m_open / max(m_bil, CLOSED_MM),
             "o_p5_mm": float(np.percentile(o, 5)), "o_p95_mm": float(np.percentile(o, 95)),
-            "bilabial_min_mm": mins}
+            "bilabial_min_mm": mins, "open_vowels": len(vowel_mid),
+            "open_vowels_closed": int(sum(m <= CLOSED_MM for m in vowel_mid))}
 
 
 def opening_mm(vertices: np.ndarray, template: np.ndarray, scale: float) -> np.ndarray:
@@ -293,8 +305,10 @@ def group_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         scored = [r[who] for r in rows if who in r]
         n = sum(s["bilabials"] for s in scored)
         ca, cr = sum(s["closed_abs"] for s in scored), sum(s["closed_rel"] for s in scored)
+        nv = sum(s.get("open_vowels", 0) for s in scored)
         out[who] = {"clips_with_phones": len(scored), "bilabials": n,
-                    "closed_abs": ca, "closed_rel": cr,
+                    "closed_abs": ca, "closed_rel": cr, "open_vowels": nv,
+                    "open_vowels_closed": sum(s.get("open_vowels_closed", 0) for s in scored),
                     "closure_abs": ca / n if n else float("nan"),
                     "closure_rel": cr / n if n else float("nan"),
                     "open_closed_ratio": mean("open_closed_ratio", who)}
@@ -320,9 +334,12 @@ def bars(groups: dict[str, dict[str, Any]], rows: Sequence[dict[str, Any]]) -> d
                                    "met": bool(gap_r >= loud_r + BAR_GAP_MARGIN)},
         "heldout_gap_r": {"value": held.get("gap_r", float("nan")),
                           "met": bool(held.get("gap_r", 0.0) >= BAR_HELDOUT_GAP_R)},
-        "heldout_lip_error_mm": {"today": held.get("lip_error_mm", float("nan")),
-                                 "target_at_most": (1 - BAR_LIP_ERROR_CUT)
-                                 * held.get("lip_error_mm", float("nan"))},
+        "heldout_lip_error_mm": {
+            "value": held.get("lip_error_mm", float("nan")),
+            "mel_baseline": MEL_HELDOUT_LIP_ERROR_MM,
+            "target_at_most": (1 - BAR_LIP_ERROR_CUT) * MEL_HELDOUT_LIP_ERROR_MM,
+            "met": bool(held.get("lip_error_mm", np.inf)
+                        <= (1 - BAR_LIP_ERROR_CUT) * MEL_HELDOUT_LIP_ERROR_MM)},
     }
 
 
@@ -353,9 +370,12 @@ def _f(x: Any, fmt: str = ".2f") -> str:
 
 def _closure_cells(s: dict[str, Any] | None) -> str:
     if not s or not s["bilabials"]:
-        return "– | – | – | –"
+        return "– | – | – | – | –"
+    nv = s.get("open_vowels", 0)
+    false = f"{s.get('open_vowels_closed', 0)} / {nv}" if nv else "–"
     return (f"{s['bilabials']} | {s['closed_abs']} ({_f(s['closure_abs'])}) | "
-            f"{s['closed_rel']} ({_f(s['closure_rel'])}) | {_f(s['open_closed_ratio'])}")
+            f"{s['closed_rel']} ({_f(s['closure_rel'])}) | {false} | "
+            f"{_f(s['open_closed_ratio'])}")
 
 
 def _rec_cell(s: dict[str, Any] | None) -> str:
@@ -375,7 +395,9 @@ def markdown(res: dict[str, Any]) -> str:
         "Definitions: `benchmarks/lipsync_check.py` (module docstring). o = inner-lip opening "
         "(vertex 13 − 14, minus the template's), mm. **closure (a)**: min o over the phone ± 1 "
         f"frame ≤ {CLOSED_MM} mm; **closure (b)**: that min < {REL_CLOSED:.0%} of the clip's "
-        "mean open-vowel o; **ratio**: mean open-vowel o ÷ max(mean bilabial o, 0.5 mm); "
+        "mean open-vowel o; **open vowels closed**: open vowels whose middle third never opens "
+        f"above {CLOSED_MM} mm (false closures), of all; "
+        "**ratio**: mean open-vowel o ÷ max(mean bilabial o, 0.5 mm); "
         "**gap r**: r of the animation's o with the front end's reconstruction of the real "
         "mouth; **loudness r**: r of the RMS dB envelope (40 ms) with the same reconstruction; "
         "**lip error**: mean over frames of the max over the face model's lip vertices of the "
@@ -401,9 +423,9 @@ def markdown(res: dict[str, Any]) -> str:
         "## Per voice group", "",
         "Closure pooled over the group's bilabials (count closed, rate); ratio, gap r, "
         "loudness r and lip error are means over the group's clips.", "",
-        "| group | clips | p/b/m | closed (a) | closed (b) | ratio | gap r | loudness r | "
-        "lip error mm | front end: closed (a) / (b) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| group | clips | p/b/m | closed (a) | closed (b) | open vowels closed | ratio | "
+        "gap r | loudness r | lip error mm | front end: closed (a) / (b) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for g, gs in res["groups"].items():
         lines.append(f"| {g}: {GROUP_TEXT[g]} | {gs['clips']} | "
@@ -425,12 +447,14 @@ def markdown(res: dict[str, Any]) -> str:
         f"- held-out GRID s1 gap r ≥ {BAR_HELDOUT_GAP_R}: "
         f"{_f(b['heldout_gap_r']['value'], '.3f')}: "
         f"{'met' if b['heldout_gap_r']['met'] else '**missed**'}.",
-        f"- held-out GRID s1 lip error: today {_f(b['heldout_lip_error_mm']['today'])} mm; "
-        f"the bar (25 % lower) is ≤ {_f(b['heldout_lip_error_mm']['target_at_most'])} mm.",
+        f"- held-out GRID s1 lip error ≤ {_f(b['heldout_lip_error_mm']['target_at_most'])} mm "
+        f"(25 % below the mel checkpoint's {_f(b['heldout_lip_error_mm']['mel_baseline'])} "
+        f"mm): {_f(b['heldout_lip_error_mm']['value'])} mm: "
+        f"{'met' if b['heldout_lip_error_mm']['met'] else '**missed**'}.",
         "", "## Per clip", "",
-        "| group | clip | s | phones | p/b/m | closed (a) | closed (b) | ratio | gap r | "
-        "loudness r | lip error mm | front end closed (a) / (b) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| group | clip | s | phones | p/b/m | closed (a) | closed (b) | open vowels closed | "
+        "ratio | gap r | loudness r | lip error mm | front end closed (a) / (b) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["clips"]:
         name = r["clip"] + (f" ({r['sentence']})" if "sentence" in r else "")
