@@ -33,11 +33,12 @@ class ConfigError(InputError):
 
 @dataclass
 class AudioEncoderConfig:
-    """Audio encoder: ``mel`` (built in, trained from scratch), ``wavlm`` (transformers) or
-    ``whisper`` (Whisper tiny.en's frozen encoder in CTranslate2 + a trainable adapter).
+    """Audio encoder: ``whisper`` (the default: Whisper tiny.en's frozen encoder in CTranslate2
+    + a trainable adapter), ``mel`` (built in, trained from scratch) or ``wavlm``
+    (transformers).
 
     Attributes:
-        kind: ``"mel"``, ``"wavlm"`` or ``"whisper"``.
+        kind: ``"whisper"`` (default), ``"mel"`` or ``"wavlm"``.
         sample_rate: Hz of the input waveform (16000 for every encoder; ``whisper`` needs it).
         n_fft: STFT size in samples (400 = 25 ms at 16 kHz).
         hop_length: STFT hop in samples (160 = 10 ms → 100 feature frames/s, above any
@@ -54,7 +55,7 @@ class AudioEncoderConfig:
             valid samples), as WavLM's feature extractor does.
     """
 
-    kind: str = "mel"
+    kind: str = "whisper"
     sample_rate: int = 16000
     n_fft: int = 400
     hop_length: int = 160

@@ -275,4 +275,4 @@ class TestErrors:
         with pytest.raises(ConfigError, match="sample_rate must be 16000"):
             ModelConfig.from_dict({"audio": {"kind": "whisper", "sample_rate": 8000,
                                              "hop_length": 80}})
-        assert ModelConfig().audio.kind == "mel"           # the default does not change
+        assert ModelConfig().audio.kind == "whisper"       # the default audio encoder

@@ -42,7 +42,7 @@ def one_thread() -> Iterator[None]:
 def tiny_model(num_vertices: int = 468, seed: int = 0) -> StyleSpeaker:
     """An untrained few-thousand-parameter model with a randomised (non-zero) mesh decoder."""
     cfg = ModelConfig.from_dict({
-        "audio": {"n_mels": 16, "width": 16, "layers": 1},
+        "audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 1},
         "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "period": 5,
                     "dropout": 0.0},
         "style": {"d_s": 8, "primitives": 2, "tcn_layers": 1, "tcn_width": 8, "tcn_kernel": 3},

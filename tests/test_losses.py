@@ -221,7 +221,7 @@ def test_lcon_mask_ignores_padding_and_gradients() -> None:
 def test_criterion_on_network_output() -> None:
     torch.manual_seed(0)
     cfg = ModelConfig.from_dict({
-        "audio": {"n_mels": 16, "width": 16, "layers": 1},
+        "audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 1},
         "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "dropout": 0.0},
         "style": {"d_s": 3, "primitives": 2, "tcn_layers": 1, "tcn_width": 8, "tcn_kernel": 3},
         "mesh": {"num_vertices": V, "fps": 30.0, "motion_scale": 0.01}})

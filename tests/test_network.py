@@ -21,7 +21,7 @@ SR, FPS, V = 16000, 30.0, 12
 def tiny_config(**decoder: object) -> ModelConfig:
     """A few-thousand-parameter model: V = 12, d_m = 16, period 5 (so the bias matters)."""
     cfg = {
-        "audio": {"n_mels": 16, "width": 16, "layers": 2},
+        "audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 2},
         "decoder": {"d_model": 16, "heads": 2, "layers": 2, "ffn": 32, "period": 5,
                     "align_window": 1, "dropout": 0.0, **decoder},
         "style": {"d_s": 8, "primitives": 4, "tcn_layers": 2, "tcn_width": 16, "tcn_kernel": 3},
