@@ -74,7 +74,7 @@ def test_detection_scores() -> None:
 
 def test_config_needs_a_frozen_encoder() -> None:
     with pytest.raises(ConfigError, match="closure.enabled needs"):
-        ModelConfig.from_dict({"closure": {"enabled": True}})
+        ModelConfig.from_dict({"closure": {"enabled": True}, "audio": {"kind": "mel"}})
     ModelConfig.from_dict({"closure": {"enabled": True}, "audio": {"kind": "whisper"}})
     with pytest.raises(ConfigError, match="closure.threshold"):
         ModelConfig.from_dict({"closure": {"threshold": 1.5}})
