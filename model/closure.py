@@ -255,7 +255,7 @@ def train_closure(checkpoint: str | os.PathLike[str],
     return save_checkpoint(out, model, face_model_id=ck.face_model_id, units=ck.units,
                            speakers=ck.speakers, centres=ck.centres, metrics=meta,
                            training={**dict(ck.meta.get("training") or {}),
-                                     "closure": {"data": [str(d) for d in data_dirs],
+                                     "closure": {"data": [Path(d).name for d in data_dirs],
                                                  **vars(cfg)}})
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,8 @@ from stylespeaker.reconstruction.audio import load_audio
 from stylespeaker.reconstruction.face_model import MODEL_ID, load_face_model
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 @pytest.fixture(scope="module")
 def shipped():
@@ -26,12 +29,17 @@ def test_shipped_and_small(shipped):
     size = sum(p.stat().st_size for p in path.iterdir())
     assert size <= 10 * 2 ** 20                       # goal: ≤ 10 MB
     cfg = shipped.config
-    assert cfg.audio.kind == "mel" and cfg.decoder.feedback == "none"
+    assert cfg.audio.kind == "whisper" and cfg.decoder.feedback == "none"
+    assert cfg.closure.enabled                        # the /p b m/ detector (model/closure.py)
     assert cfg.style.source == "reference" and cfg.style.infusion == "primitives"
     assert shipped.face_model_id == MODEL_ID and shipped.num_vertices == 468
-    assert len(shipped.speakers) == 36 and shipped.centres.shape == (36, cfg.style.d_s)
+    # 36 synthetic speakers + the real GRID speaker of `corpus grid`
+    assert len(shipped.speakers) == 37 and shipped.centres.shape == (37, cfg.style.d_s)
+    assert shipped.speakers[-1] == "grid_s1"
     metrics = json.loads((path / "metrics.json").read_text())
-    assert metrics["epoch"] == 50                     # the full default schedule
+    recipe = json.loads((ROOT / "docs" / "results" / "default_recipe.json").read_text())
+    assert shipped.meta["training"]["epochs"] == recipe["epochs"]   # the whole schedule ran
+    assert metrics["closure_val"]["bilabials_found"] > 0.9
 
 
 def test_trained_not_a_placeholder(shipped, real_dir):
@@ -67,3 +75,32 @@ def test_commands_use_it_without_checkpoint(tmp_path, real_dir):
     assert r.exit_code == 0, r.output
     rows = json.loads(r.stdout)
     assert rows[0]["same_checkpoint"] is True
+
+
+def test_lips_close_at_real_bilabials(shipped, real_dir):
+    """On a real voice the shipped model closes the lips (≤ 0.5 mm, the benchmark's rule) at
+    most /p b m/ of the forced alignment, thanks to its closure detector; the network alone
+    leaves them apart (docs/benchmarks/lipsync.md)."""
+    from stylespeaker.model.corpus.articulation import load_phone_json
+    from stylespeaker.model.inference import InferenceModel
+
+    wav = real_dir / "speech" / "sense_and_sensibility_01_austen_64kb-0920.wav"
+    phones = load_phone_json(wav.with_suffix(".phone.json"))
+    au = load_audio(wav, sample_rate=16000)
+    model = InferenceModel.load(shipped, "cpu")
+    motion = model.generate_motion(au.samples, shipped.centres[0].numpy())
+    o = (motion[:, 13, 1] - motion[:, 14, 1]) * 1000
+    model.network.closure_detector, det = None, model.network.closure_detector
+    try:
+        plain = model.generate_motion(au.samples, shipped.centres[0].numpy())
+    finally:
+        model.network.closure_detector = det
+    o_plain = (plain[:, 13, 1] - plain[:, 14, 1]) * 1000
+    closed = closed_plain = n = 0
+    for p in phones:
+        if p.symbol.upper().rstrip("012") in ("P", "B", "M"):
+            lo, hi = max(int(np.ceil(p.start_s * 30 - 1)), 0), int(np.floor(p.end_s * 30 + 1))
+            n += 1
+            closed += o[lo:hi + 1].min() <= 0.5
+            closed_plain += o_plain[lo:hi + 1].min() <= 0.5
+    assert n >= 8 and closed >= 0.8 * n and closed_plain < closed
