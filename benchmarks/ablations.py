@@ -73,8 +73,9 @@ def run_one(data: str, runs: Path, variant: str, seed: int, epochs: int) -> dict
     done = out / "eval.json"
     if done.is_file():
         return json.loads(done.read_text())
+    # the mel encoder: the documented ablations were run with it (the default is Whisper now)
     cfg = merge({"epochs": epochs, "lr_decay_epoch": epochs - 1, "seed": seed,
-                 "num_threads": 1}, VARIANTS[variant])
+                 "num_threads": 1, "model": {"audio": {"kind": "mel"}}}, VARIANTS[variant])
     out.mkdir(parents=True, exist_ok=True)
     (out / "ablation_config.json").write_text(json.dumps(cfg, indent=1))
     env = _bench.thread_env(1)
