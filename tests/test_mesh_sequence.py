@@ -205,11 +205,13 @@ def test_existing_output_needs_force(tmp_path: Path) -> None:
 
 
 def test_failed_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    def broken(fh, **arrays):  # writes half a file, then fails
+    from stylespeaker.reconstruction import mesh_sequence as ms
+
+    def broken(fh, arrays):  # writes half a file, then fails
         fh.write(b"PK\x03\x04 half")
         raise RuntimeError("disk on fire")
 
-    monkeypatch.setattr(np, "savez_compressed", broken)
+    monkeypatch.setattr(ms, "_write_npz", broken)
     with pytest.raises(RuntimeError):
         make_seq().save(tmp_path / "seq.npz")
     assert list(tmp_path.iterdir()) == []
@@ -444,3 +446,19 @@ def test_export_frames_failure_leaves_nothing(tmp_path: Path,
     with pytest.raises(RuntimeError):
         make_seq(n=3).export_frames(tmp_path / "frames")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_large_float_arrays_are_stored_small_ones_deflated(tmp_path: Path) -> None:
+    import zipfile
+
+    seq = make_seq()
+    big = np.repeat(seq.vertices, 1 + (1 << 20) // seq.vertices.nbytes, axis=0)
+    long = MeshSequence(vertices=big, faces=seq.faces, fps=seq.fps, template=seq.template)
+    long.save(tmp_path / "long.npz")
+    with zipfile.ZipFile(tmp_path / "long.npz") as zf:
+        kinds = {i.filename: i.compress_type for i in zf.infolist()}
+    assert kinds["vertices.npy"] == zipfile.ZIP_STORED
+    assert kinds["faces.npy"] == zipfile.ZIP_DEFLATED
+    back = MeshSequence.load(tmp_path / "long.npz")
+    assert np.array_equal(back.vertices, big) and np.array_equal(back.faces, seq.faces)
+
