@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 import torch
+from conftest import needs_whisper
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.model import whisper as W
@@ -17,15 +18,6 @@ from stylespeaker.model.config import AudioEncoderConfig, ConfigError, ModelConf
 SR = 16000
 
 
-def _has_whisper() -> bool:
-    try:
-        W.load_whisper()
-    except InputError:
-        return False
-    return True
-
-
-needs_whisper = pytest.mark.skipif(not _has_whisper(), reason="extra 'whisper' not installed")
 
 
 def _speechlike(seconds: float, seed: int = 0) -> np.ndarray:

@@ -8,25 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, needs_whisper
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.model import closure as C
 from stylespeaker.model.config import ClosureConfig, ConfigError, ModelConfig
 from stylespeaker.model.corpus.grid_corpus import closure_field, opening_mm
 from stylespeaker.reconstruction.face_model import load_face_model
-
-
-def _has_whisper() -> bool:
-    try:
-        from stylespeaker.model.whisper import load_whisper
-        load_whisper()
-    except InputError:
-        return False
-    return True
-
-
-needs_whisper = pytest.mark.skipif(not _has_whisper(), reason="extra 'whisper' not installed")
 
 
 def test_frame_labels_cover_bilabials_only() -> None:

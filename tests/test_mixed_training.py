@@ -10,25 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, needs_whisper
 
 from stylespeaker.common.errors import InputError
 from stylespeaker.model.config import AudioEncoderConfig, ConfigError
 from stylespeaker.model.corpus import layout as L
 from stylespeaker.model.datasets import concat_datasets, open_dataset
 from stylespeaker.model.train import TrainConfig, _weighted_pool, train
-
-
-def _has_whisper() -> bool:
-    try:
-        from stylespeaker.model.whisper import load_whisper
-        load_whisper()
-    except InputError:
-        return False
-    return True
-
-
-needs_whisper = pytest.mark.skipif(not _has_whisper(), reason="extra 'whisper' not installed")
 
 
 def renamed_copy(src: Path, dst: Path, prefix: str, keep: int | None = None) -> Path:

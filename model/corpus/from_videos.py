@@ -291,24 +291,32 @@ def _rebase(tmp: Path, recon: list[_Clip]) -> np.ndarray:
     return speaker_t
 
 
-def _metadata(vdir: Path, fps: float, fm: Any, warnings: list[str],
-              splits: dict[str, list[str]], speakers_meta: dict[str, Any],
-              utterances: dict[str, Any], seen_subjects: list[str],
-              unseen_subjects: list[str]) -> dict[str, Any]:
-    """``metadata.json`` of a corpus from videos (``docs/corpus.md``)."""
+def metadata_header(generator: str, version: int, source: Path, fps: float,
+                    fm: Any) -> dict[str, Any]:
+    """The first keys of a reconstructed corpus's ``metadata.json`` (format, kind, generator,
+    source, fps, units, sample rate, face model, file names); ``corpus grid`` shares them."""
     from ...reconstruction.reconstruct import tool_version
 
     return {
         "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "from-videos",
-        "generator": {"name": GENERATOR, "version": GENERATOR_VERSION,
-                      "tool_version": tool_version()},
-        "source": os.fspath(vdir), "fps": float(fps), "units": "m",
+        "generator": {"name": generator, "version": version, "tool_version": tool_version()},
+        "source": os.fspath(source), "fps": float(fps), "units": "m",
         "sample_rate": L.SAMPLE_RATE,
         "face_model": {"id": fm.model_id, "num_vertices": fm.num_vertices,
                        "num_faces": int(len(fm.faces)),
                        "fingerprint": fm.arrays.fingerprint()},
         "files": {"wav": L.WAV_DIR, "vertices": L.VERTICES_DIR, "templates": L.TEMPLATES,
                   "faces": L.FACES, "template_mesh": L.TEMPLATE_OBJ},
+    }
+
+
+def _metadata(vdir: Path, fps: float, fm: Any, warnings: list[str],
+              splits: dict[str, list[str]], speakers_meta: dict[str, Any],
+              utterances: dict[str, Any], seen_subjects: list[str],
+              unseen_subjects: list[str]) -> dict[str, Any]:
+    """``metadata.json`` of a corpus from videos (``docs/corpus.md``)."""
+    return {
+        **metadata_header(GENERATOR, GENERATOR_VERSION, vdir, fps, fm),
         "subjects": {"train": seen_subjects, "unseen": unseen_subjects},
         "split_rule": {"per_seen_speaker": "clips sorted by name; test-a = last "
                        "round(0.1 n) (>= 1 if n >= 2), val = the round(0.1 n) before "

@@ -42,7 +42,14 @@ from stylespeaker.common.progress import Progress, report
 from ...reconstruction.face_model import load_face_model
 from . import grid
 from . import layout as L
-from .from_videos import _SAFE_SENTENCE, _SAFE_SUBJECT, _Clip, _safe, aligned_audio
+from .from_videos import (
+    _SAFE_SENTENCE,
+    _SAFE_SUBJECT,
+    _Clip,
+    _safe,
+    aligned_audio,
+    metadata_header,
+)
 
 GENERATOR = "stylespeaker.model.corpus.grid_corpus"
 GENERATOR_VERSION = 1
@@ -400,24 +407,15 @@ def corpus_from_grid(grid_dir: str | os.PathLike[str], outdir: str | os.PathLike
 def _metadata(gdir: Path, fps: float, fm: Any, subject: str, clips: list[_Clip],
               cfg: ClosureCompensation | None) -> dict[str, Any]:
     """``metadata.json`` of a GRID corpus (``docs/corpus.md``)."""
-    from ...reconstruction.reconstruct import tool_version
-
+    head = metadata_header(GENERATOR, GENERATOR_VERSION, gdir, fps, fm)
+    head["files"]["phonemes"] = L.PHONEMES_DIR
     splits: dict[str, list[str]] = {s: [] for s in L.SPLITS}
     for c in clips:
         splits[c.info["split"]].append(c.sid)
     train = [dict(c.info["compensation"], frames=c.info["frames"]) for c in clips
              if c.info["split"] == "train"]
     return {
-        "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "from-videos",
-        "generator": {"name": GENERATOR, "version": GENERATOR_VERSION,
-                      "tool_version": tool_version()},
-        "source": os.fspath(gdir), "dataset": "GRID", "fps": float(fps), "units": "m",
-        "sample_rate": L.SAMPLE_RATE,
-        "face_model": {"id": fm.model_id, "num_vertices": fm.num_vertices,
-                       "num_faces": int(len(fm.faces)),
-                       "fingerprint": fm.arrays.fingerprint()},
-        "files": {"wav": L.WAV_DIR, "vertices": L.VERTICES_DIR, "templates": L.TEMPLATES,
-                  "faces": L.FACES, "template_mesh": L.TEMPLATE_OBJ},
+        **head, "dataset": "GRID",
         "subjects": {"train": [subject], "unseen": []},
         "split_rule": {"test-a": "grid.validation_ids: every 9th id in sorted order "
                        "(the lip-sync benchmark's held-out clips)",
