@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import json
 import os
 import platform
@@ -279,6 +280,18 @@ RECON_CACHE_ENV = "STYLESPEAKER_RECON_CACHE"
 (unset = no cache). For re-running the real-media benchmarks on several checkpoints."""
 
 
+@functools.lru_cache(maxsize=1)
+def _frontend_digest() -> str:
+    """sha256 of the front end's source files (a changed front end invalidates the cache),
+    read once per process."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for src in sorted((ROOT / "reconstruction").glob("*.py")):
+        h.update(src.read_bytes())
+    return h.hexdigest()
+
+
 def reconstruct(video: str | os.PathLike[str], fps: float) -> Any:
     """``reconstruct_video(video, fps, device="cpu")``'s MeshSequence, from the cache folder
     named by ``$STYLESPEAKER_RECON_CACHE`` when it holds this file's reconstruction (key: the
@@ -292,9 +305,7 @@ def reconstruct(video: str | os.PathLike[str], fps: float) -> Any:
     if not folder:
         return reconstruct_video(video, fps=fps, device="cpu")[0]
     h = hashlib.sha256(Path(video).read_bytes())
-    for src in sorted((ROOT / "reconstruction").glob("*.py")):   # front-end code changes
-        h.update(src.read_bytes())
-    h.update(f"|{float(fps)!r}".encode())
+    h.update(f"|{_frontend_digest()}|{float(fps)!r}".encode())
     path = Path(folder) / f"{Path(video).stem}-{h.hexdigest()[:16]}.npz"
     if path.is_file():
         return MeshSequence.load(path)

@@ -32,23 +32,6 @@ FRAMES = {"rest": 0, "open vowel (jaw 1.0)": 29, "blink, jaw 0.85": 45,
 SKIN, HOT = np.array([0.78, 0.66, 0.60]), np.array([0.95, 0.35, 0.15])
 
 
-def source_sequence(fm) -> object:
-    """90 frames at 30 fps: jawOpen 0 → 1 → 0.2, a blink at 40-49, then the lips sealed
-    (mouthClose 0.5 from 60, mouthPress 1 from 75): a MeshSequence of the face model."""
-    from stylespeaker.reconstruction.mesh_sequence import MeshSequence
-
-    names, T = fm.shape_names, 90
-    c = np.zeros((T, len(names)), np.float32)
-    c[:, names.index("jawOpen")] = np.r_[np.linspace(0, 1, 30), np.linspace(1, 0.2, 30),
-                                         np.full(30, 0.2)]
-    c[60:, names.index("mouthClose")] = 0.5
-    c[75:, names.index("mouthPressLeft")] = c[75:, names.index("mouthPressRight")] = 1.0
-    c[40:50, names.index("eyeBlinkLeft")] = c[40:50, names.index("eyeBlinkRight")] = 1.0
-    v = fm.template[None] + np.einsum("tk,kvc->tvc", c, fm.shapes)
-    return MeshSequence(v, fm.faces, 30.0, fm.template, coefficients=c,
-                        coefficient_names=names, meta={"source": "rig"})
-
-
 def _tiles(frames: np.ndarray, rest: np.ndarray, faces: np.ndarray, mm: float) -> np.ndarray:
     """(K, TILE, TILE, 3) renders of (K, V, 3) frames, tinted by distance from ``rest``
     (``mm``: units per face-model millimetre), turned 20° about y, framed on the rest."""
@@ -67,7 +50,7 @@ def _tiles(frames: np.ndarray, rest: np.ndarray, faces: np.ndarray, mm: float) -
 
 def main() -> None:
     _bench.parser(__doc__).parse_args()  # no options; --help says what the script writes
-    from test_retarget import ROT, SHIFT, _build
+    from test_retarget import ROT, SHIFT, _build, source_sequence
 
     from stylespeaker.adapt import retarget as RT
     from stylespeaker.reconstruction.face_model import build_face_model_arrays

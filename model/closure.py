@@ -42,6 +42,7 @@ from torch import Tensor, nn
 from stylespeaker.common.errors import InputError
 
 from .config import ClosureConfig, ModelConfig
+from .corpus import layout as L
 from .network import StyleSpeaker
 
 BILABIALS = frozenset({"p", "b", "m", "P", "B", "M"})
@@ -152,7 +153,9 @@ def _examples(index: Any, seqs: Sequence[Any], cache: Any, fps: float
     for s in seqs:
         smp = index.load(s)
         T = smp.vertices.shape[0]
-        ph = _phonemes(Path(s.vertices).parent.parent / "phonemes" / f"{s.id}.json")
+        # the sequence's own corpus (several may be concatenated): <root>/vertices_npy/<id>.npy
+        root = Path(s.vertices).parent.parent
+        ph = _phonemes(root / L.PHONEMES_DIR / f"{s.id}.json")
         out.append((cache.get(smp.audio, T), frame_labels(ph, T, fps)))
     return out
 

@@ -790,6 +790,8 @@ class Trainer:
         if cfg.reference_views:
             self._use_views(data_dir, Path(cfg.reference_views))
         self.counts = _draw_counts(cfg.data_weights, self.data, data_dirs)
+        self._pool_epoch: int | None = None       # the epoch _pool_items was drawn for
+        self._pool_items: list[int] = []
         self.sampler = torch.utils.data.DistributedSampler(
             range(sum(self.counts)), num_replicas=dd.world, rank=dd.rank, shuffle=True,
             seed=cfg.seed, drop_last=False)
@@ -974,7 +976,7 @@ class Trainer:
         None when every item is drawn once (the sampler's positions are the indices)."""
         if self.cfg.data_weights is None:
             return None
-        if getattr(self, "_pool_epoch", None) != epoch:
+        if self._pool_epoch != epoch:
             self._pool_epoch, self._pool_items = epoch, _weighted_pool(
                 self.data.sources, self.counts, _rng(self.cfg.seed, epoch, 2 ** 31 - 1))
         return self._pool_items

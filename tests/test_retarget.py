@@ -32,8 +32,7 @@ def fm():
     return build_face_model_arrays()
 
 
-@pytest.fixture(scope="module")
-def source(fm) -> MeshSequence:
+def source_sequence(fm) -> MeshSequence:
     """jawOpen ramps 0 → 1 → 0.2, then mouthClose (and mouthPress) seal the lips at jaw 0.2;
     the eyes blink in frames 40-49 (the eyelids move, separate eyeballs must not)."""
     names, T = fm.shape_names, 90
@@ -46,6 +45,11 @@ def source(fm) -> MeshSequence:
     v = fm.template[None] + np.einsum("tk,kvc->tvc", c, fm.shapes)
     return MeshSequence(v, fm.faces, 30.0, fm.template, coefficients=c,
                         coefficient_names=names, meta={"source": "rig"})
+
+
+@pytest.fixture(scope="module")
+def source(fm) -> MeshSequence:
+    return source_sequence(fm)
 
 
 def _gap_mm(v: np.ndarray) -> np.ndarray:
