@@ -1,37 +1,58 @@
-"""Adaptation on real media (issue 6's gating check).
+"""Style from real video (issues 6 and 13): does a real person's style survive the trip?
 
-For each talking clip in ``../shared/data/real/video/``: the front end reconstructs the whole
-clip; its first half (video only) is the style reference; the second half's audio is animated
-with (a) the clip's own style and (b) the next clip's style; the front end's reconstruction
-of the second half is the pseudo ground truth (as 3D-MEAD does). Reported per clip: the
-correlation of the inner-lip gap (vertex 13 − 14, vertical) between prediction and pseudo
-ground truth, and ``lve_mm`` (metrics.lve on motion = vertices − own template).
+For each talking clip in ``../shared/data/real/video/`` (people the model never saw): the front
+end reconstructs the whole clip; its **first half** (video only) is the style reference; the
+**second half's audio** is animated with every clip's style; the front end's reconstruction of
+the second half is the pseudo ground truth (as 3D-MEAD does). The held-out sentences of
+``../shared/data/grid_s1`` (``grid.validation_ids``, never trained on) are scored the same way
+as a *seen* speaker, with the 12 clips' styles as the others.
 
-    .venv/bin/python benchmarks/real_media_check.py [--checkpoint CKPT]
+Reported per clip: LVE (metrics.lve on the lips, motion = vertices − own template, mm) with the
+own style and the mean over the other styles, the own style's rank among all references (1 =
+best), the inner-lip gap correlation (vertex 13 − 14, vertical) and the loudness envelope's,
+and two **statistics-matching baselines** (no learned style): the model's motion for the mean
+training style, rescaled per region (lower face, upper face) and axis so that its amplitude
+matches the reference's (*amplitude*), and also shifted so that its per-vertex mean matches
+the reference's (*amplitude + rest*). Then ``inspect``'s nearest training speaker and
+dominant primitive for each real reference, and the spread of the real styles against the
+training speakers'.
+
+Reference rule: the reference is the first half of the clip, whatever its length (the real
+clips are 1.5–5 s, far below the 60 s reference window); a clip with fewer than
+``2 * MIN_REFERENCE_FRAMES`` frames is skipped and listed.
+
+    .venv/bin/python benchmarks/real_media_check.py [--checkpoint CKPT] [--out DIR]
     # writes docs/benchmarks/real_media.{md,json}
 """
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import soundfile as sf
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when loaded by path
 import _bench
+from lipsync_check import grid_s1_validation_ids
 
 from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
+from stylespeaker.adapt.inspect import inspect_styles
 from stylespeaker.model import metrics as M
+from stylespeaker.model.corpus.pseudo_speakers import LOWER_REGIONS, UPPER_REGIONS, smooth_mask
 from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
-from stylespeaker.reconstruction.reconstruct import reconstruct_video
 from stylespeaker.reconstruction.video import extract_audio
+
+MIN_REFERENCE_FRAMES = 30
+"""A reference shorter than 1 s (30 frames) is not used: the clip is skipped and listed."""
 
 
 def gap(v: np.ndarray) -> np.ndarray:
@@ -52,6 +73,102 @@ def loudness_r(speech: Audio, gap_gt: np.ndarray, fps: float) -> float:
     if env.std() == 0 or gap_gt.std() == 0:
         return float("nan")
     return float(np.corrcoef(env, gap_gt)[0, 1])
+
+
+@dataclasses.dataclass
+class Case:
+    """One clip: its reference half's style and motion, the second half's speech and truth."""
+
+    name: str
+    group: str
+    style: Any
+    reference: np.ndarray      # (T_r, V, 3) motion of the first half
+    speech: Audio
+    truth: Any                 # MeshSequence of the second half
+
+
+def split_clip(video: Path, name: str, group: str, lm: Any) -> Case | None:
+    """First half → style, second half → speech + truth; None for a too-short clip."""
+    seq = _bench.reconstruct(video, 30.0)
+    half = seq.num_frames // 2
+    if half < MIN_REFERENCE_FRAMES:
+        return None
+    first, second = seq.slice(0, half), seq.slice(half, seq.num_frames)
+    samples, sr = extract_audio(video, sr=16000)
+    # extract_audio starts at the container's time 0, as the reconstruction's frame 0 does
+    start = int(round(half / seq.fps * sr))
+    speech = Audio(samples=samples[start:start + int(round(second.duration * sr))],
+                   sample_rate=sr, source=str(video))
+    style = extract_style([first], lm, name=name)
+    return Case(name, group, style, first.vertices - first.template, speech, second)
+
+
+def group_of(name: str) -> str:
+    return "grid_s1 (seen)" if name.startswith("s1_") else \
+        "GRID" if name.startswith("grid_") else "MEAD" if name.startswith("mead_") else "web"
+
+
+class Baseline:
+    """Statistics matching without a learned style (issue 13, item 1).
+
+    m0 = the model's motion with S_r = the mean training centre (the speaker-independent
+    motion); per region (lower / upper face, smooth masks) and axis, its deviations from its own
+    per-vertex mean are scaled by RMS(reference deviations) / RMS(m0 deviations), clipped to
+    [0.25, 4]; *rest* also replaces m0's per-vertex mean by the reference's."""
+
+    def __init__(self, fm: Any, lm: Any) -> None:
+        self.masks = [smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in regs])),
+                                  fm.faces, fm.num_vertices)
+                      for regs in (LOWER_REGIONS, UPPER_REGIONS)]
+        self.lm = lm
+        self.mean_style = lm.checkpoint.centres.double().mean(0).numpy()
+
+    def neutral(self, style: Any) -> Any:
+        pi = self.lm.primitive_weights(self.mean_style)
+        return dataclasses.replace(style, name="mean training style",
+                                   speaker_style=self.mean_style, primitive_weights=pi)
+
+    def adapt(self, m0: np.ndarray, ref: np.ndarray, rest: bool) -> np.ndarray:
+        """m0 (T, V, 3), ref (T_r, V, 3) motion → the baseline's (T, V, 3)."""
+        mean0, mref = m0.mean(0), ref.mean(0)
+        d0, dref = m0 - mean0, ref - mref
+        field = np.ones(m0.shape[1:])
+        for w in self.masks:
+            sel = w > 0.5
+            for a in range(3):
+                s = np.sqrt(np.mean(dref[:, sel, a] ** 2)) / max(
+                    np.sqrt(np.mean(d0[:, sel, a] ** 2)), 1e-12)
+                field[:, a] += w * (float(np.clip(s, 0.25, 4.0)) - 1.0)
+        return (mref if rest else mean0) + d0 * field
+
+
+def score(case: Case, styles: list[Any], lm: Any, lips: np.ndarray,
+          baseline: Baseline) -> dict[str, Any]:
+    """LVE and gap r of ``case`` with each of ``styles`` (index 0 = its own) and the
+    baselines."""
+    gt = case.truth
+    gm = gt.vertices - gt.template
+    g_gt = gap(gt.vertices)
+    lves, rs = [], []
+    for st in styles:
+        pred = animate(case.speech, [st], lm, on_warning=lambda m: None)
+        T = min(pred.num_frames, gt.num_frames)
+        lves.append(M.lve(gm[:T] * 1000, (pred.vertices[:T] - pred.template) * 1000, lips))
+        g = gap(pred.vertices[:T])
+        rs.append(float(np.corrcoef(g, g_gt[:T])[0, 1]) if g.std() > 0 else float("nan"))
+    m0 = animate(case.speech, [baseline.neutral(case.style)], lm, on_warning=lambda m: None)
+    T = min(m0.num_frames, gt.num_frames)
+    m0m = m0.vertices[:T] - m0.template
+    row = {"clip": case.name, "group": case.group, "frames": gt.num_frames,
+           "reference_frames": int(case.reference.shape[0]),
+           "own_lve_mm": lves[0], "other_lve_mm": float(np.mean(lves[1:])),
+           "own_rank": 1 + int(sum(v < lves[0] for v in lves[1:])), "references": len(lves),
+           "own_gap_r": rs[0], "other_gap_r": float(np.nanmean(rs[1:])),
+           "loudness_gap_r": loudness_r(case.speech, g_gt, gt.fps),
+           "mean_style_lve_mm": M.lve(gm[:T] * 1000, m0m * 1000, lips)}
+    for key, rest in (("baseline_amplitude_lve_mm", False), ("baseline_rest_lve_mm", True)):
+        row[key] = M.lve(gm[:T] * 1000, baseline.adapt(m0m, case.reference, rest) * 1000, lips)
+    return row
 
 
 def cli_commands(clip: Path | None, checkpoint: str) -> dict[str, float]:
@@ -80,130 +197,189 @@ def cli_commands(clip: Path | None, checkpoint: str) -> dict[str, float]:
     return out
 
 
+def pairwise(X: np.ndarray) -> float:
+    """Mean Euclidean distance over the pairs of rows of X."""
+    return float(np.mean([np.linalg.norm(a - b) for i, a in enumerate(X) for b in X[i + 1:]]))
+
+
+def style_space(cases: list[Case], lm: Any) -> dict[str, Any]:
+    """Where the real references land: ``inspect`` rows and their spread vs the centres."""
+    ck = lm.checkpoint
+    rows = inspect_styles([c.style for c in cases], lm, top=3)
+    S = np.array([c.style.speaker_style for c in cases])
+    mu = ck.centres.double().numpy()
+    synth = np.array([not n.startswith("grid_") for n in ck.speakers])
+    dom = lm.network.primitive_weights(ck.centres).argmax(1).numpy()
+    real_dom = [r["top_primitives"][0]["index"] for r in rows]
+    out = {"real_norm": float(np.linalg.norm(S, axis=1).mean()),
+           "centre_norm": float(np.linalg.norm(mu, axis=1).mean()),
+           "real_pairwise": pairwise(S), "centre_pairwise": pairwise(mu),
+           "synthetic_centre_pairwise": pairwise(mu[synth]) if synth.sum() > 1 else None,
+           "real_dominant_primitives": sorted(set(real_dom)),
+           "centre_dominant_primitives": sorted({int(i) for i in dom}),
+           "references": [{"clip": c.name, "nearest": r["nearest_speakers"][0]["speaker"],
+                           "distance": r["nearest_speakers"][0]["distance"],
+                           "top_primitive": r["top_primitives"][0]["index"],
+                           "top_weight": r["top_primitives"][0]["weight"],
+                           "norm": r["style_norm"]} for c, r in zip(cases, rows, strict=True)]}
+    out["spread_ratio"] = out["real_pairwise"] / out["centre_pairwise"]
+    return out
+
+
+def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    def mean(k: str) -> float:
+        return float(np.nanmean([r[k] for r in rows]))
+
+    n = len(rows)
+    quarter = [r["own_rank"] <= max(1, r["references"] // 4) for r in rows]
+    own, other = mean("own_lve_mm"), mean("other_lve_mm")
+    return {"clips": n, "own_lve_mm": own, "other_lve_mm": other,
+            "own_below_other": 1 - own / other, "own_better": int(sum(
+                r["own_lve_mm"] < r["other_lve_mm"] for r in rows)),
+            "best_quarter": int(sum(quarter)), "own_gap_r": mean("own_gap_r"),
+            "loudness_gap_r": mean("loudness_gap_r"), "mean_style_lve_mm": mean(
+                "mean_style_lve_mm"),
+            "baseline_amplitude_lve_mm": mean("baseline_amplitude_lve_mm"),
+            "baseline_rest_lve_mm": mean("baseline_rest_lve_mm")}
+
+
+def markdown(res: dict[str, Any]) -> str:
+    s, sp = res["summary"], res["style_space"]
+    lines = ["# Style from real video", "",
+             _bench.generated_by("benchmarks/real_media_check.py", res["date"], res["machine"])
+             + f"; checkpoint `{res['checkpoint']}`.", "",
+             "Per clip: first half (video) → style; second half's audio → animation; the "
+             "front end's reconstruction of the second half is the pseudo ground truth (LVE on "
+             "the lips, mm). *own* = the clip's own style; *other* = the mean over the other "
+             "references' styles (the other real clips; for the grid_s1 rows, the 12 real "
+             "clips); *rank* = the own style's place among all references (1 = best); "
+             "*mean style* = the model with the mean training style; *baseline amp.* / "
+             "*+ rest* = statistics matching without a learned style (the mean-style motion "
+             "rescaled per region and axis to the reference's amplitude; + its per-vertex "
+             "mean moved to the reference's); *loudness r* = the loudness envelope's "
+             "correlation with the truth's inner-lip gap (the scale a model must beat). "
+             f"Reference rule: the first half, whatever its length; clips under "
+             f"{2 * MIN_REFERENCE_FRAMES} frames are skipped"
+             + (f" ({', '.join(res['skipped'])})" if res["skipped"] else " (none were)") + ".",
+             "",
+             "| clip | frames | LVE own | LVE other | own rank | mean style | baseline amp. | "
+             "baseline + rest | gap r own | loudness r |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        lines.append(f"| {r['clip']} | {r['frames']} | {r['own_lve_mm']:.2f} | "
+                     f"{r['other_lve_mm']:.2f} | {r['own_rank']}/{r['references']} | "
+                     f"{r['mean_style_lve_mm']:.2f} | {r['baseline_amplitude_lve_mm']:.2f} | "
+                     f"{r['baseline_rest_lve_mm']:.2f} | {r['own_gap_r']:.3f} | "
+                     f"{r['loudness_gap_r']:.3f} |")
+    lines += ["", "Per group (means):", "",
+              "| group | clips | LVE own | LVE other | own below other | own better | "
+              "best quarter | baseline amp. | baseline + rest | gap r own | loudness r |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for g, x in list(res["groups"].items()) + [("**all 12 real clips**", s)]:
+        lines.append(f"| {g} | {x['clips']} | {x['own_lve_mm']:.2f} | {x['other_lve_mm']:.2f} "
+                     f"| {x['own_below_other']:.1%} | {x['own_better']}/{x['clips']} | "
+                     f"{x['best_quarter']}/{x['clips']} | {x['baseline_amplitude_lve_mm']:.2f} "
+                     f"| {x['baseline_rest_lve_mm']:.2f} | {x['own_gap_r']:.3f} | "
+                     f"{x['loudness_gap_r']:.3f} |")
+    b = res["bars"]
+
+    def met(k: str) -> str:
+        return "**met**" if b[k] else "**not met**"
+
+    lines += ["", "Bars (the 12 real clips, people the model never saw):", "",
+              f"- own-style LVE ≥ 5 % below other: {s['own_below_other']:.1%} — "
+              f"{met('own_5pct_below_other')}",
+              f"- own style in the best quarter (rank ≤ {res['quarter_rank']}) for at least "
+              f"half of the clips: {s['best_quarter']}/{s['clips']} — {met('best_quarter')}",
+              f"- learned style beats the statistics-matching baselines: own "
+              f"{s['own_lve_mm']:.2f} mm vs amplitude {s['baseline_amplitude_lve_mm']:.2f} / "
+              f"+ rest {s['baseline_rest_lve_mm']:.2f} mm — {met('beats_baseline')}",
+              f"- real styles spread ≥ 70 % of the training speakers', > 2 dominant "
+              f"primitives: {sp['spread_ratio']:.0%}, {len(sp['real_dominant_primitives'])} "
+              f"({sp['real_dominant_primitives']}) — {met('spread')}",
+              f"- (issue 6) mean inner-lip gap r ≥ 0.35: {s['own_gap_r']:.3f} — "
+              f"{met('gap_r')}", "",
+              "## The real references in style space (`inspect`)", "",
+              f"S_r of the {len(sp['references'])} real references: mean norm "
+              f"{sp['real_norm']:.2f} (the {res['num_centres']} training centres μ: "
+              f"{sp['centre_norm']:.2f}); mean pairwise distance {sp['real_pairwise']:.2f} vs "
+              f"{sp['centre_pairwise']:.2f} between the centres"
+              + (f" ({sp['synthetic_centre_pairwise']:.2f} between the synthetic ones)"
+                 if sp["synthetic_centre_pairwise"] is not None else "")
+              + f"; dominant primitives of the real references {sp['real_dominant_primitives']}"
+              f", of the centres {sp['centre_dominant_primitives']}.", "",
+              "| reference | nearest training speaker | distance | top primitive (π) | "
+              "‖S_r‖ |", "|---|---|---|---|---|"]
+    for r in sp["references"]:
+        lines.append(f"| {r['clip']} | {r['nearest']} | {r['distance']:.2f} | "
+                     f"{r['top_primitive']} ({r['top_weight']:.2f}) | {r['norm']:.2f} |")
+    t = res["timing_s"]
+    lines += ["", "Wall time (API): " + ", ".join(
+        f"{k} {v:.1f} s" for k, v in t.items() if not k.startswith("cli_")), "",
+        "Wall time of each CLI command (a fresh process each, one clip, `"
+        + res["cli_clip"] + "`): " + ", ".join(
+            f"`{k[4:-2]}` {v:.1f} s" for k, v in t.items() if k.startswith("cli_")), ""]
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = _bench.parser(__doc__, out=_bench.DOCS, checkpoint=True)
+    ap.add_argument("--grid-s1", type=int, default=50,
+                    help="held-out grid_s1 sentences to score as the seen speaker (0 = none)")
+    ap.add_argument("--no-cli", action="store_true", help="skip the CLI timings")
     args = ap.parse_args()
     args.checkpoint = _bench.checkpoint_or_default(args.checkpoint)
     _bench.set_threads(1)
     lm = load_model(args.checkpoint, "cpu")
     fm = load_face_model()
     lips = fm.regions["lips"]
-    clips = _bench.real_clips()
+    baseline = Baseline(fm, lm)
     t0 = time.time()
-    halves = {}
-    timing: dict[str, float] = {"reconstruct_s": 0.0, "extract_s": 0.0, "animate_s": 0.0}
+    clips = _bench.real_clips()
+    cases, skipped = [], []
     for clip in clips:
-        t = time.time()
-        seq, _ = reconstruct_video(clip, fps=30.0)
-        timing["reconstruct_s"] += time.time() - t
-        half = seq.num_frames // 2
-        first, second = seq.slice(0, half), seq.slice(half, seq.num_frames)
-        samples, sr = extract_audio(clip, sr=16000)
-        # extract_audio starts at the container's time 0; the first video frame may be later
-        start = int(round(half / seq.fps * sr))
-        speech = Audio(samples=samples[start:start + int(round(second.duration * sr))],
-                       sample_rate=sr, source=str(clip))
-        t = time.time()
-        style = extract_style([first], lm, name=clip.stem)
-        timing["extract_s"] += time.time() - t
-        halves[clip.name] = (style, speech, second)
+        c = split_clip(clip, clip.name, group_of(clip.name), lm)
+        (cases.append(c) if c is not None else skipped.append(clip.name))
+    seen = []
+    for cid in grid_s1_validation_ids()[: args.grid_s1]:
+        c = split_clip(_bench.GRID_S1 / "video" / f"{cid}.mpg", f"s1_{cid}", "grid_s1 (seen)",
+                       lm)
+        (seen.append(c) if c is not None else skipped.append(f"s1_{cid}"))
+    t_prep = time.time() - t0
     rows = []
-    names = list(halves)
-    for name in names:
-        style, speech, gt = halves[name]
-        row: dict = {"clip": name, "frames": gt.num_frames}
-        others = []
-        for j, other_name in enumerate([name] + [n for n in names if n != name]):
-            st = halves[other_name][0]
-            t = time.time()
-            pred = animate(speech, [st], lm, on_warning=lambda m: None)
-            timing["animate_s"] += time.time() - t
-            T = min(pred.num_frames, gt.num_frames)
-            pm = pred.vertices[:T] - pred.template
-            gm = gt.vertices[:T] - gt.template
-            g_pred, g_gt = gap(pred.vertices[:T]), gap(gt.vertices[:T])
-            r = float(np.corrcoef(g_pred, g_gt)[0, 1]) if g_pred.std() > 0 else float("nan")
-            lve = M.lve(gm * 1000, pm * 1000, lips)
-            if j == 0:
-                row["own_gap_r"], row["own_lve_mm"] = r, lve
-                row["loudness_gap_r"] = loudness_r(speech, g_gt, gt.fps)
-            else:
-                others.append((r, lve))
-        row["other_gap_r"] = float(np.nanmean([o[0] for o in others]))
-        row["other_lve_mm"] = float(np.mean([o[1] for o in others]))
-        row["own_rank"] = 1 + sum(o[1] < row["own_lve_mm"] for o in others)
-        rows.append(row)
-    own_r = float(np.nanmean([r["own_gap_r"] for r in rows]))
-    own_lve = float(np.mean([r["own_lve_mm"] for r in rows]))
-    other_lve = float(np.mean([r["other_lve_mm"] for r in rows]))
-    loud_r = float(np.nanmean([r["loudness_gap_r"] for r in rows]))
-    timing.update(cli_commands(clips[-1] if clips else None, args.checkpoint))
-    # where the real references land in the style space, against the training centres
-    S = np.array([halves[n][0].speaker_style for n in names])
-    P = np.array([halves[n][0].primitive_weights for n in names])
-    mu = lm.checkpoint.centres.numpy()
-
-    def pair(X: np.ndarray) -> float:
-        return float(np.mean([np.linalg.norm(a - b) for i, a in enumerate(X)
-                              for b in X[i + 1:]]))
-
-    space = {"real_norm": float(np.linalg.norm(S, axis=1).mean()),
-             "centre_norm": float(np.linalg.norm(mu, axis=1).mean()),
-             "real_pairwise": pair(S), "centre_pairwise": pair(mu),
-             "real_dominant_primitives": sorted({int(i) for i in P.argmax(1)}),
-             "centre_dominant_primitives": len({int(i) for i in
-                                                lm.network.primitive_weights(
-                                                    lm.checkpoint.centres).argmax(1)})}
-    result = {"date": _bench.timestamp(), "checkpoint": args.checkpoint,
-              "machine": f"{_bench.machine_torch()}, 1 thread",
-              "rows": rows, "mean_own_gap_r": own_r, "mean_own_lve_mm": own_lve,
-              "mean_other_lve_mm": other_lve, "mean_loudness_gap_r": loud_r,
-              "style_space": space,
-              "bar_gap_r": own_r >= 0.35,
-              "bar_own_below_other": own_lve < other_lve, "timing_s": timing,
-              "wall_s": time.time() - t0}
-    lines = ["# Adaptation on real media", "",
-             _bench.generated_by("benchmarks/real_media_check.py", result["date"],
-                                 result["machine"]) + f"; checkpoint `{args.checkpoint}`.", "",
-             "Per clip: first half (video) → style; second half's audio → animation; the "
-             "front end's reconstruction of the second half is the pseudo ground truth. "
-             "*own* = the clip's own style; *other* = the mean over the styles of the "
-             f"{len(names) - 1} other clips; *rank* = the own style's place among all "
-             f"{len(names)} styles by LVE (1 = best); *loudness r* = the correlation of the "
-             "speech's RMS loudness envelope with the pseudo ground truth's gap (the "
-             "scale a model must beat).", "",
-             "| clip | frames | gap r (own) | gap r (other) | loudness r | LVE mm (own) | "
-             "LVE mm (other) | own rank |",
-             "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['clip']} | {r['frames']} | {r['own_gap_r']:.3f} | "
-                     f"{r['other_gap_r']:.3f} | {r['loudness_gap_r']:.3f} | "
-                     f"{r['own_lve_mm']:.2f} | {r['other_lve_mm']:.2f} | {r['own_rank']} |")
-    lines += ["", f"Mean inner-lip gap correlation (own style): **{own_r:.3f}** (bar ≥ 0.35: "
-              f"**{'met' if own_r >= 0.35 else 'not met'}**). Mean LVE own {own_lve:.2f} mm vs "
-              f"other {other_lve:.2f} mm (bar own < other: "
-              f"**{'met' if own_lve < other_lve else 'not met'}**).", "",
-              f"Loudness alone: mean r = {loud_r:.3f}.", "",
-              "Style space: the real references' S_r have mean norm "
-              f"{space['real_norm']:.2f} (training speakers' centres μ: "
-              f"{space['centre_norm']:.2f}) and lie {space['real_pairwise']:.2f} apart on "
-              f"average (centres: {space['centre_pairwise']:.2f}); their dominant primitives: "
-              f"{space['real_dominant_primitives']} (the 36 centres use "
-              f"{space['centre_dominant_primitives']} different ones): the real styles are "
-              f"{space['real_pairwise'] / space['centre_pairwise']:.0%} as spread as the "
-              "training speakers'"
-              + (" and lie outside their region" if space["real_norm"]
-                 > 1.2 * space["centre_norm"] else "")
-              + ".", "",
-              "Wall time (API, all clips): " + ", ".join(
-                  f"{k} {v:.1f} s" for k, v in timing.items() if not k.startswith("cli_")),
-              "", "Wall time of each CLI command (a fresh process each, one clip, "
-              "`" + (clips[-1].name if clips else "-") + "`): " + ", ".join(
-                  f"`{k[4:-2]}` {v:.1f} s" for k, v in timing.items() if k.startswith("cli_")),
-              ""]
-    _bench.write_report(args.out, "real_media", "\n".join(lines), result, indent=1,
-                        newline=False)
-    print("\n".join(lines))
+    for c in cases:
+        others = [o.style for o in cases if o is not c]
+        rows.append(score(c, [c.style, *others], lm, lips, baseline))
+    seen_rows = [score(c, [c.style, *[o.style for o in cases]], lm, lips, baseline)
+                 for c in seen]
+    groups: dict[str, Any] = {}
+    for g in ("GRID", "MEAD", "web"):
+        sel = [r for r in rows if r["group"] == g]
+        if sel:
+            groups[g] = summary(sel)
+    if seen_rows:
+        groups["grid_s1 held-out (seen)"] = summary(seen_rows)
+    s = summary(rows)
+    sp = style_space(cases, lm)
+    quarter = max(1, len(cases) // 4)
+    bars = {"own_5pct_below_other": s["own_below_other"] >= 0.05,
+            "best_quarter": s["best_quarter"] * 2 >= s["clips"],
+            "beats_baseline": s["own_lve_mm"] < min(s["baseline_amplitude_lve_mm"],
+                                                    s["baseline_rest_lve_mm"]),
+            "spread": sp["spread_ratio"] >= 0.7 and len(sp["real_dominant_primitives"]) > 2,
+            "gap_r": s["own_gap_r"] >= 0.35}
+    timing = {"reconstruct+extract_s": t_prep, "score_s": time.time() - t0 - t_prep}
+    if not args.no_cli:
+        timing.update(cli_commands(clips[-1], args.checkpoint))
+    res = {"date": _bench.timestamp(), "checkpoint": args.checkpoint,
+           "machine": f"{_bench.machine_torch()}, 1 thread", "rows": rows + seen_rows,
+           "groups": groups, "summary": s, "bars": bars, "style_space": sp,
+           "quarter_rank": quarter, "num_centres": int(len(lm.checkpoint.speakers)),
+           "skipped": skipped, "timing_s": timing, "cli_clip": clips[-1].name,
+           "wall_s": time.time() - t0}
+    text = markdown(res)
+    _bench.write_report(args.out, "real_media", text, res, indent=1, newline=False)
+    print(text)
 
 
 if __name__ == "__main__":

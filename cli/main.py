@@ -818,6 +818,39 @@ def corpus_grid_cmd(
         typer.echo(f"wrote {out}")
 
 
+@corpus_app.command("pseudo-speakers", epilog="Example:\n\n  stylespeaker corpus "
+                    "pseudo-speakers data/grid_corpus data/grid_pseudo --speakers 24\n\n"
+                    "  stylespeaker train data/synth data/grid_corpus data/grid_pseudo -o "
+                    "runs/style")
+@cli_errors
+def corpus_pseudo_speakers_cmd(
+    source: Annotated[Path, typer.Argument(help="A one-speaker corpus made from real video "
+                                           "(corpus grid).")],
+    outdir: Annotated[Path, typer.Argument(help="Output folder.")],
+    speakers: Annotated[int, typer.Option("--speakers", min=1, help="Pseudo-speakers to "
+                                          "make.")] = 24,
+    train_per_speaker: Annotated[int, typer.Option(
+        "--train-per-speaker", min=1, help="Train sentences each draws.")] = 90,
+    val_per_speaker: Annotated[int, typer.Option(
+        "--val-per-speaker", min=0, help="Val sentences each draws.")] = 10,
+    seed: Annotated[int, typer.Option("--seed", help="Styles' and subsets' seed.")] = 0,
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Real pseudo-speakers: the source speaker's motion with other manners (amplitude per
+    region, width, asymmetry, smoothing) and the same speech, for the style path
+    (docs/corpus.md)."""
+    from stylespeaker.model.corpus.pseudo_speakers import corpus_pseudo_speakers
+
+    with _progress(quiet, "building pseudo-speakers") as cb:
+        out = corpus_pseudo_speakers(source, outdir, speakers=speakers,
+                                     train_per_speaker=train_per_speaker,
+                                     val_per_speaker=val_per_speaker, seed=seed, force=force,
+                                     progress=_stage_progress(cb))
+    if not quiet:
+        typer.echo(f"wrote {out}")
+
+
 @corpus_app.command("views", epilog="Example:\n\n  stylespeaker corpus views data/synth "
                     "--per-speaker 10 --workers 2\n\n  then train with "
                     '{"reference_views": "reference_views"} in the config')

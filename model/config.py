@@ -125,6 +125,13 @@ class StyleConfig:
             speaking style extractors read (a style from the dynamics only). Tried to make
             styles of real reconstructions land nearer the training styles; measured worse on
             both the synthetic test sets and the real clips, so off (docs/model.md).
+        invariant_offsets: rank of the subspace of *constant* offsets the two motion style
+            extractors ignore (0 = none). Training fills the subspace from the face model:
+            its identity basis plus the 6 rigid modes (39 for the default face model), the
+            directions in which a monocular fit can trade a held expression for the face's
+            shape or pose (docs/benchmarks/closed_loop.md). The component of the reference's
+            temporal mean in that span is removed, so the split of a video between neutral
+            face and motion does not move the style (docs/model.md).
         source: where S_r comes from. ``"reference"`` (the paper): the speaker style
             extractor on a reference motion. ``"onehot"``: FaceFormer's baseline — a learned
             embedding per training speaker (initialised at the one-hot codes); an unseen
@@ -141,6 +148,7 @@ class StyleConfig:
     alpha: float = 0.1
     infusion: str = "primitives"
     centre_motion: bool = False
+    invariant_offsets: int = 0
     source: str = "reference"
     num_speakers: int = 0
 
@@ -276,6 +284,8 @@ class ModelConfig:
             (s.d_s > 0 and s.primitives >= 1 and s.tcn_layers >= 0 and s.tcn_width > 0,
              "style sizes must be positive (primitives >= 1)"),
             (s.tcn_kernel % 2 == 1, "style.tcn_kernel must be odd"),
+            (0 <= s.invariant_offsets <= 3 * m.num_vertices,
+             "style.invariant_offsets must be in [0, 3 * mesh.num_vertices]"),
             (s.infusion in INFUSION_KINDS, f"style.infusion must be one of "
                                            f"{', '.join(INFUSION_KINDS)}, not {s.infusion!r}"),
             (s.source in STYLE_SOURCES, f"style.source must be one of "

@@ -543,6 +543,10 @@ class StyleSpeaker(nn.Module):
                                                                    sc.d_s), dim=-1)
             self.speaker_embedding = nn.Parameter(emb)
         self.speaking_extractor = StyleExtractor(V3, sc)  # target motion → S_g
+        # orthonormal (3V, k) basis of the constant offsets the style ignores; filled by
+        # training (set_offset_basis) and saved with the weights
+        self.register_buffer("offset_basis", torch.zeros(V3, sc.invariant_offsets)
+                             if sc.invariant_offsets > 0 else None)
         self.audio_extractor = StyleExtractor(d_a, sc)    # audio features → S_a
         self.enhance = nn.Linear(2 * sc.d_s, sc.d_s)      # W_s, b_s of eq. 1
         self.infusion = StyleInfusion(sc.d_s, d, sc.primitives, sc.infusion)
@@ -584,13 +588,29 @@ class StyleSpeaker(nn.Module):
         """Normalised (B, T, 3V) input of a motion style extractor; with
         ``style.centre_motion`` each vertex's mean over the valid frames is removed, so the
         style depends on the dynamics, not on how a reconstruction split the rest face
-        between template and motion."""
+        between template and motion; with ``style.invariant_offsets`` only the mean's
+        component in ``offset_basis`` (the directions a monocular fit cannot separate from the
+        face's shape) is removed, and the rest of a held expression still counts."""
         x = self._motion(motion)
-        if not self.config.style.centre_motion:
+        if not self.config.style.centre_motion and self.offset_basis is None:
             return x
         mask = length_mask(lengths.to(x.device), x.shape[1])[..., None].to(x.dtype)
         mean = (x * mask).sum(1, keepdim=True) / mask.sum(1, keepdim=True).clamp(min=1.0)
-        return (x - mean) * mask
+        if self.config.style.centre_motion:
+            return (x - mean) * mask
+        B_ = self.offset_basis.to(x.dtype)                                   # (3V, k)
+        return (x - (mean @ B_) @ B_.T) * mask
+
+    def set_offset_basis(self, basis: Tensor) -> None:
+        """Set the subspace of constant offsets the style ignores (``style.invariant_offsets``):
+        (3V, k) with any scale; it is orthonormalised here."""
+        if self.offset_basis is None:
+            raise ValueError("this model has style.invariant_offsets = 0")
+        if tuple(basis.shape) != tuple(self.offset_basis.shape):
+            raise ValueError(f"offset basis must be {tuple(self.offset_basis.shape)}, got "
+                             f"{tuple(basis.shape)}")
+        q, _ = torch.linalg.qr(basis.to(torch.float64))
+        self.offset_basis.copy_(q.to(self.offset_basis))
 
     def embedded_style(self, speaker_ids: Tensor) -> Tensor:
         """One-hot baseline: S_r of training speakers (B,) long → (B, d_s); id −1 (an unseen

@@ -460,6 +460,25 @@ def _lip_pairs(index: DatasetIndex) -> Tensor:
     return torch.tensor(pairs, dtype=torch.long)
 
 
+def _offset_basis(index: DatasetIndex, rank: int) -> Tensor:
+    """``style.invariant_offsets``' basis for data of the default face model (model/offsets.py).
+
+    Raises:
+        InputError: other data (no identity basis known) or a rank other than the face
+            model's (identity size + 6).
+    """
+    from ..reconstruction.face_model import MODEL_ID, load_face_model
+    from .offsets import split_basis, split_rank
+    if _face_model_id(index) != MODEL_ID:
+        raise InputError(index.root, "style.invariant_offsets needs data of the default face "
+                                     f"model ({MODEL_ID}), whose identity basis is known")
+    fm = load_face_model()
+    if rank != split_rank(fm):
+        raise InputError(index.root, f"style.invariant_offsets must be {split_rank(fm)} for "
+                                     f"{MODEL_ID} (identity basis + 6 rigid modes), got {rank}")
+    return split_basis(fm).to(torch.float32)
+
+
 def _face_model_id(index: DatasetIndex) -> str:
     fm = (index.metadata or {}).get("face_model")
     if isinstance(fm, dict) and isinstance(fm.get("id"), str):
@@ -771,6 +790,9 @@ class Trainer:
 
         torch.manual_seed(cfg.seed)
         self.model = StyleSpeaker(self.mcfg)
+        if self.mcfg.style.invariant_offsets > 0:
+            self.model.set_offset_basis(_offset_basis(self.data.index,
+                                                      self.mcfg.style.invariant_offsets))
         self.criterion = StyleSpeakerCriterion(
             cfg.loss, self.model.audio_encoder.output_dim, self.mcfg.decoder.d_model,
             len(self.data.speakers), self.mcfg.style.d_s, seed=cfg.seed,

@@ -1,0 +1,186 @@
+"""model.corpus.pseudo_speakers: style transformations of one real speaker's motion."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from stylespeaker.cli.main import app
+from stylespeaker.common.errors import InputError
+from stylespeaker.model.corpus import layout as L
+from stylespeaker.model.corpus import pseudo_speakers as P
+from stylespeaker.model.datasets import open_dataset
+from stylespeaker.reconstruction.face_model import load_face_model
+
+FPS = 30.0
+
+
+@pytest.fixture(scope="module")
+def fm():
+    return load_face_model()
+
+
+@pytest.fixture(scope="module")
+def masks(fm):
+    lower = P.smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in P.LOWER_REGIONS])),
+                          fm.faces, fm.num_vertices)
+    upper = P.smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in P.UPPER_REGIONS])),
+                          fm.faces, fm.num_vertices)
+    return lower, upper
+
+
+def _clip(fm, n: int, phase: float) -> np.ndarray:
+    """(n, V, 3) motion: jaw opening and a brow raise, different timing per clip."""
+    t = np.arange(n) / FPS
+    jaw = fm.arrays.shapes[fm.shape_index("jawOpen")]
+    brow = fm.arrays.shapes[fm.shape_index("browInnerUp")]
+    a = 0.5 * (1 - np.cos(2 * np.pi * 3 * t + phase))
+    b = 0.3 * (1 - np.cos(2 * np.pi * 0.7 * t + phase))
+    return a[:, None, None] * jaw[None] + b[:, None, None] * brow[None]
+
+
+def _source(root: Path, fm, subjects=("spk",), fingerprint: str | None = None) -> Path:
+    """A hand-made corpus of ours: per subject 4 train, 2 val, 1 test-a sentences."""
+    for d in (L.WAV_DIR, L.VERTICES_DIR, L.PHONEMES_DIR):
+        (root / d).mkdir(parents=True)
+    tpl = fm.arrays.template.astype(np.float32)
+    utts, splits = {}, {"train": [], "val": [], "test-a": []}
+    rng = np.random.default_rng(0)
+    for subj in subjects:
+        for k, split in enumerate(["train"] * 4 + ["val"] * 2 + ["test-a"]):
+            sid = L.sequence_id(subj, f"s{k}")
+            n = 40 + 5 * k
+            L.write_vertices(root / L.VERTICES_DIR / f"{sid}.npy", tpl + _clip(fm, n, k))
+            L.write_wav(root / L.WAV_DIR / f"{sid}.wav",
+                        0.1 * rng.standard_normal(int(n / FPS * 16000)).astype(np.float32))
+            L.write_json(root / L.PHONEMES_DIR / f"{sid}.json", {"phones": []})
+            utts[sid] = {"subject": subj, "sentence": f"s{k}", "split": split, "frames": n}
+            splits[split].append(sid)
+    L.write_templates(root / L.TEMPLATES, {s: tpl for s in subjects})
+    L.write_faces(root, fm.faces, fm.arrays.template)
+    L.write_json(root / L.METADATA, {
+        "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "from-videos", "fps": FPS,
+        "units": "m", "sample_rate": 16000,
+        "face_model": {"id": fm.model_id, "num_vertices": fm.num_vertices,
+                       "fingerprint": fingerprint or fm.arrays.fingerprint()},
+        "subjects": {"train": list(subjects), "unseen": []},
+        "splits": splits, "utterances": utts})
+    return root
+
+
+def test_smooth_mask_is_one_inside_and_falls_off(fm, masks):
+    lower, upper = masks
+    lips = fm.regions["lips"]
+    assert np.all(lower[lips] == 1.0) and np.all((lower >= 0) & (lower <= 1))
+    assert lower[fm.regions["forehead"]].max() == 0.0          # far from the mouth
+    ring = (lower > 0) & (lower < 1)
+    assert ring.sum() > 0                                       # a soft edge, no seam
+    assert upper[fm.regions["eyebrows"]].min() == 1.0 and upper[lips].max() == 0.0
+
+
+def test_scale_field_factors(fm, masks):
+    lower, upper = masks
+    tpl = fm.arrays.template
+    S = P.scale_field(P.PseudoStyle(lower=2.0, upper=0.5, width=1.0, asymmetry=0.0,
+                                    smoothing=0.0), tpl, lower, upper)
+    lips, brows = fm.regions["lips"], fm.regions["eyebrows"]
+    np.testing.assert_allclose(S[lips], 2.0)
+    np.testing.assert_allclose(S[brows], 0.5)
+    W = P.scale_field(P.PseudoStyle(1.0, 1.0, 1.5, 0.0, 0.0), tpl, lower, upper)
+    np.testing.assert_allclose(W[lips, 0], 1.5)                # width: x only
+    np.testing.assert_allclose(W[lips, 1:], 1.0)
+    A = P.scale_field(P.PseudoStyle(1.0, 1.0, 1.0, 0.2, 0.0), tpl, lower, upper)
+    x = tpl[lips, 0] - np.median(tpl[:, 0])
+    left, right = lips[x > 0.01], lips[x < -0.01]
+    assert A[left, 1].mean() > 1.1 and A[right, 1].mean() < 0.9   # one side more, one less
+
+
+def test_gaussian_smooth():
+    m = np.zeros((31, 2, 3))
+    m[15] = 1.0
+    s = P.gaussian_smooth(m, 1.5)
+    assert s.sum() == pytest.approx(m.sum())                   # area kept
+    assert s[15, 0, 0] < 0.5 and s[14, 0, 0] > 0.0             # peak spread
+    np.testing.assert_array_equal(P.gaussian_smooth(m, 0.0), m)
+    c = np.ones((10, 1, 3))
+    np.testing.assert_allclose(P.gaussian_smooth(c, 1.0), c)   # constants unchanged
+
+
+def test_corpus_end_to_end(tmp_path, fm, masks):
+    src = _source(tmp_path / "src", fm)
+    out = P.corpus_pseudo_speakers(src, tmp_path / "pseudo", speakers=3, train_per_speaker=2,
+                                   val_per_speaker=1, seed=7)
+    ix = open_dataset(out)
+    assert ix.train_subjects == ["spk_p00", "spk_p01", "spk_p02"]
+    meta = json.loads((out / L.METADATA).read_text())
+    assert meta["kind"] == "pseudo-speakers" and not meta["splits"]["test-a"]
+    assert len(meta["splits"]["train"]) == 6 and len(meta["splits"]["val"]) == 3
+    source = json.loads((src / L.METADATA).read_text())["utterances"]
+    tpl = L.read_templates(src / L.TEMPLATES)["spk"].astype(np.float64)
+    for sid, u in meta["utterances"].items():
+        assert source[u["source_utterance"]]["split"] == u["split"]   # test-a never used
+        a, _ = L.read_wav(out / L.WAV_DIR / f"{sid}.wav")
+        b, _ = L.read_wav(src / L.WAV_DIR / f"{u['source_utterance']}.wav")
+        np.testing.assert_array_equal(a, b)                    # same speech
+        st = P.PseudoStyle(**meta["speakers"][u["subject"]]["style"])
+        v = L.read_vertices(out / L.VERTICES_DIR / f"{sid}.npy")
+        m0 = L.read_vertices(src / L.VERTICES_DIR / f"{u['source_utterance']}.npy") - tpl
+        want = tpl + P.transform_motion(m0, st, P.scale_field(st, tpl, *masks))
+        np.testing.assert_allclose(v, want, atol=1e-6)
+        assert (out / L.PHONEMES_DIR / f"{sid}.json").is_file()
+    # the same seed gives the same corpus; another seed other manners
+    again = P.corpus_pseudo_speakers(src, tmp_path / "again", speakers=3, train_per_speaker=2,
+                                     val_per_speaker=1, seed=7)
+    assert json.loads((again / L.METADATA).read_text())["speakers"] == meta["speakers"]
+    other = P.corpus_pseudo_speakers(src, tmp_path / "other", speakers=3, train_per_speaker=2,
+                                     val_per_speaker=1, seed=8)
+    assert json.loads((other / L.METADATA).read_text())["speakers"] != meta["speakers"]
+
+
+def test_manners_differ_where_they_should(tmp_path, fm):
+    src = _source(tmp_path / "src", fm)
+    out = P.corpus_pseudo_speakers(src, tmp_path / "p", speakers=6, train_per_speaker=4,
+                                   val_per_speaker=0, seed=1)
+    meta = json.loads((out / L.METADATA).read_text())
+    tpl = L.read_templates(src / L.TEMPLATES)["spk"]
+    lips = fm.regions["lips"]
+    amp = {}
+    for sid, u in meta["utterances"].items():
+        if u["sentence"] != "s0":
+            continue
+        m = L.read_vertices(out / L.VERTICES_DIR / f"{sid}.npy") - tpl
+        amp[u["subject"]] = (np.abs(m[:, lips]).max(), meta["speakers"][u["subject"]]["style"])
+    base = np.abs(_clip(fm, 40, 0)[:, lips]).max()
+    for a, st in amp.values():             # lip amplitude follows the speaker's lower factor
+        assert a / base == pytest.approx(st["lower"] * max(1 + abs(st["asymmetry"]), 1)
+                                         * max(st["width"], 1), rel=0.35)
+
+
+def test_bad_sources(tmp_path, fm):
+    two = _source(tmp_path / "two", fm, subjects=("a", "b"))
+    with pytest.raises(InputError, match="one-speaker corpus, has 2 subjects"):
+        P.corpus_pseudo_speakers(two, tmp_path / "x")
+    other = _source(tmp_path / "other", fm, fingerprint="0" * 64)
+    with pytest.raises(InputError, match="not made with this project's face model"):
+        P.corpus_pseudo_speakers(other, tmp_path / "y")
+    with pytest.raises(InputError, match="metadata.json"):
+        P.corpus_pseudo_speakers(tmp_path / "missing", tmp_path / "z")
+    assert not any((tmp_path / n).exists() for n in "xyz")
+
+
+def test_cli(tmp_path, fm):
+    src = _source(tmp_path / "src", fm)
+    r = CliRunner().invoke(app, ["corpus", "pseudo-speakers", str(src), str(tmp_path / "out"),
+                                 "--speakers", "2", "--train-per-speaker", "2",
+                                 "--val-per-speaker", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    assert open_dataset(tmp_path / "out").train_subjects == ["spk_p00", "spk_p01"]
+    r = CliRunner().invoke(app, ["corpus", "pseudo-speakers", str(src), str(tmp_path / "out"),
+                                 "-q"])
+    assert r.exit_code != 0 and "exists" in r.output and "Traceback" not in r.output
+    assert os.path.isdir(tmp_path / "out")
