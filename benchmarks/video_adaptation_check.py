@@ -11,6 +11,14 @@ vertices − own template, mm). Each clip is animated with its own style and wit
 clip's style; the same is done with styles extracted from the clean (true) first-half
 motion — the upper bound a perfect front end would give.
 
+Also the **split check** (issue 13, item 3): the front end splits a video into neutral face and
+motion in its own way; ``split`` moves the clean first half's per-vertex mean by the component,
+in the face model's identity + rigid span (model/offsets.py), of the difference between the
+reconstruction's mean and the clean one — the split the front end actually made — and reports
+how far that moves S_r, next to how far the whole front end moves it, both relative to the
+mean squared distance between the training speakers' centres. A model with
+``style.invariant_offsets`` gives 0 for the split by construction.
+
 Writes ``docs/benchmarks/video_adaptation.md`` and ``.json``.
 """
 
@@ -29,6 +37,7 @@ from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
 from stylespeaker.model import metrics as M
 from stylespeaker.model.corpus.synthetic_video import render_clip
+from stylespeaker.model.offsets import split_basis
 from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.fitting import FitOptions
@@ -82,6 +91,8 @@ def main() -> None:
     faces = load_face_model().faces
     data = [clip_data(args.work, k, args.seconds, args.ridge) for k in range(args.clips)]
     styles: dict[str, list] = {"front end": [], "clean": []}
+    B = split_basis(load_face_model()).numpy()
+    split_shift, split_styles = [], []
     tests = []
     for k, d in enumerate(data):
         T = d["true_v"].shape[0]
@@ -91,6 +102,15 @@ def main() -> None:
                            ("clean", d["true_v"], d["true_t"])):
             ref = MeshSequence(vertices=v[:half], faces=faces, fps=fps, template=t)
             styles[kind].append(extract_style([ref], lm, name=f"clip{k}"))
+        # the front end's split, applied to the clean motion
+        rec_m = (d["rec_v"][:half] - d["rec_t"]).astype(np.float64)
+        clean_m = (d["true_v"][:half] - d["true_t"]).astype(np.float64)
+        delta = (rec_m.mean(0) - clean_m.mean(0)).reshape(-1)
+        moved = (B @ (B.T @ delta)).reshape(-1, 3)
+        split_shift.append(float(np.linalg.norm(moved) / max(np.linalg.norm(delta), 1e-12)))
+        ref = MeshSequence(vertices=(d["true_v"][:half] + moved).astype(np.float32),
+                           faces=faces, fps=fps, template=d["true_t"])
+        split_styles.append(extract_style([ref], lm, name=f"clip{k}-split"))
         sr = int(d["sr"])
         a = int(round(half / fps * sr))
         speech = Audio(samples=d["audio"][a:a + int(round((T - half) / fps * sr))],
@@ -115,8 +135,19 @@ def main() -> None:
                      "own_better_clips": int(sum(o < t for o, t in zip(own, other,
                                                                          strict=True))),
                      "median_rank": float(np.median(ranks)), "ranks": ranks})
+    mu = lm.checkpoint.centres.double().numpy()
+    scale = float(np.mean([np.sum((a - b) ** 2) for i, a in enumerate(mu) for b in mu[i + 1:]]))
+
+    def d2(xs: list, ys: list) -> float:
+        return float(np.mean([np.sum((x.speaker_style - y.speaker_style) ** 2)
+                              for x, y in zip(xs, ys, strict=True)]))
+
+    split = {"front_end_shift": d2(styles["front end"], styles["clean"]) / scale,
+             "split_shift": d2(split_styles, styles["clean"]) / scale,
+             "split_fraction_of_mean_change": float(np.mean(split_shift)),
+             "centre_scale": scale}
     result = {"date": _bench.timestamp(), "checkpoint": ckpt, "ridge": args.ridge,
-              "clips": args.clips, "seconds": args.seconds, "rows": rows,
+              "clips": args.clips, "seconds": args.seconds, "rows": rows, "split": split,
               "wall_s": round(time.time() - t0, 1)}
     lines = [
         "# Adaptation from video, against the true motion (rendered speakers)", "",
@@ -139,7 +170,13 @@ def main() -> None:
                      f"{r['median_rank']:g} |")
     lines += ["", "*front end* is the product's path (video → reconstruct → extract-style); "
               "*clean* extracts the style from the true motion of the same first half, the "
-              "bound a perfect front end would reach.", ""]
+              "bound a perfect front end would reach.", "",
+              "Split check: the front end's change of the reference's per-vertex mean lies "
+              f"{split['split_fraction_of_mean_change']:.0%} (norm, mean over clips) in the "
+              "face model's identity + rigid span. ‖S_r(front end) − S_r(clean)‖² = "
+              f"**{split['front_end_shift']:.3f}** and ‖S_r(clean moved by that split) − "
+              f"S_r(clean)‖² = **{split['split_shift']:.3f}**, both relative to the mean "
+              f"squared distance between the training centres ({scale:.2f}).", ""]
     _bench.write_report(args.out, args.name, "\n".join(lines), result, indent=1, newline=False)
     print("\n".join(lines))
 
