@@ -28,6 +28,7 @@ clips are 1.5–5 s, far below the 60 s reference window); a clip with fewer tha
 from __future__ import annotations
 
 import dataclasses
+import os
 import subprocess
 import sys
 import tempfile
@@ -315,7 +316,9 @@ def markdown(res: dict[str, Any]) -> str:
                      f"{r['top_primitive']} ({r['top_weight']:.2f}) | {r['norm']:.2f} |")
     t = res["timing_s"]
     lines += ["", "Wall time (API): " + ", ".join(
-        f"{k} {v:.1f} s" for k, v in t.items() if not k.startswith("cli_")), "",
+        f"{k} {v:.1f} s" for k, v in t.items() if not k.startswith("cli_"))
+        + (" (front-end reconstructions read from `$STYLESPEAKER_RECON_CACHE`)"
+           if res.get("recon_cache") else ""), "",
         "Wall time of each CLI command (a fresh process each, one clip, `"
         + res["cli_clip"] + "`): " + ", ".join(
             f"`{k[4:-2]}` {v:.1f} s" for k, v in t.items() if k.startswith("cli_")), ""]
@@ -376,6 +379,7 @@ def main() -> None:
            "groups": groups, "summary": s, "bars": bars, "style_space": sp,
            "quarter_rank": quarter, "num_centres": int(len(lm.checkpoint.speakers)),
            "skipped": skipped, "timing_s": timing, "cli_clip": clips[-1].name,
+           "recon_cache": bool(os.environ.get(_bench.RECON_CACHE_ENV)),
            "wall_s": time.time() - t0}
     text = markdown(res)
     _bench.write_report(args.out, "real_media", text, res, indent=1, newline=False)
