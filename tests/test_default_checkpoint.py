@@ -33,9 +33,14 @@ def test_shipped_and_small(shipped):
     assert cfg.closure.enabled                        # the /p b m/ detector (model/closure.py)
     assert cfg.style.source == "reference" and cfg.style.infusion == "primitives"
     assert shipped.face_model_id == MODEL_ID and shipped.num_vertices == 468
-    # 36 synthetic speakers + the real GRID speaker of `corpus grid`
-    assert len(shipped.speakers) == 37 and shipped.centres.shape == (37, cfg.style.d_s)
-    assert shipped.speakers[-1] == "grid_s1"
+    # 36 synthetic speakers + the real GRID speaker of `corpus grid` + its 24 pseudo-speakers
+    assert len(shipped.speakers) == 61 and shipped.centres.shape == (61, cfg.style.d_s)
+    assert shipped.speakers[36] == "grid_s1"
+    assert shipped.speakers[37:] == [f"grid_s1_p{k:02d}" for k in range(24)]
+    # the split invariance (model/offsets.py), its basis saved with the weights
+    assert cfg.style.invariant_offsets == 39
+    B = shipped.state_dict["offset_basis"].double()
+    assert torch.allclose(B.T @ B, torch.eye(39, dtype=B.dtype), atol=1e-5)
     metrics = json.loads((path / "metrics.json").read_text())
     recipe = json.loads((ROOT / "docs" / "results" / "default_recipe.json").read_text())
     assert shipped.meta["training"]["epochs"] == recipe["epochs"]   # the whole schedule ran
