@@ -52,6 +52,10 @@ from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.video import extract_audio
 
+SEEN_CLIPS = ("grid_bbaf2n.mpg",)
+"""Clips of ``real/video`` by the training speaker (``../shared/data/real/README.md``: grid_bbaf2n
+is GRID speaker s1, one of the held-out sentences); the bars are also given without them."""
+
 MIN_REFERENCE_FRAMES = 30
 """A reference shorter than 1 s (30 frames) is not used: the clip is skipped and listed."""
 
@@ -287,7 +291,17 @@ def markdown(res: dict[str, Any]) -> str:
     def met(k: str) -> str:
         return "**met**" if b[k] else "**not met**"
 
-    lines += ["", "Bars (the 12 real clips, people the model never saw):", "",
+    unseen = [r for r in res["rows"] if r["group"] != "grid_s1 (seen)"
+              and r["clip"] not in SEEN_CLIPS]
+    u = summary(unseen) if unseen else None
+    lines += ["", f"Bars (the {s['clips']} real clips)"
+              + (f"; {s['clips'] - u['clips']} of them (`"
+                 + "`, `".join(r["clip"] for r in res["rows"][: s["clips"]]
+                              if r not in unseen) + "`) is speaker s1 (a sentence of the "
+                 "held-out split; real/README.md), the seen speaker; without it: own "
+                 f"{u['own_lve_mm']:.2f} vs other {u['other_lve_mm']:.2f} mm "
+                 f"({u['own_below_other']:.1%}), best quarter {u['best_quarter']}/{u['clips']}"
+                 if u is not None and u["clips"] < s["clips"] else "") + ":", "",
               f"- own-style LVE ≥ 5 % below other: {s['own_below_other']:.1%} — "
               f"{met('own_5pct_below_other')}",
               f"- own style in the best quarter (rank ≤ {res['quarter_rank']}) for at least "
