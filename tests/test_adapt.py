@@ -264,10 +264,12 @@ def test_animate_silence_is_a_still_face(tmp_path, device):
     im, st = _shipped_zero_style(device)
     sil = animate(_wav(tmp_path / "s.wav", 2.0, "silence"), [st], im)
     assert sil.num_frames == 60 and np.isfinite(sil.vertices).all()
-    # measured 0.46, 2.16 with the Whisper model (mel: 0.14, 0.98): the lips relax slowly
-    # from 1.7 mm to 0.5 mm open over the 2 s, no movement with the syllable rhythm
-    assert _spread_mm(sil) < 0.5 and _lip_range_mm(sil) < 2.5
-    assert 1000 * np.abs(sil.motion.mean(axis=0)).max() < 3.0         # a small offset (2.3)
+    # measured 0.62, 1.81 mm with the style-aware Whisper model (previous Whisper default 0.46,
+    # 2.16; mel 0.14, 0.98): the lips relax slowly over the 2 s, no movement with the
+    # syllable rhythm; training speakers' styles give 0.61–1.01 mm (a larger-amplitude style
+    # relaxes by more), real speech ≥ 5× that (next test)
+    assert _spread_mm(sil) < 0.8 and _lip_range_mm(sil) < 2.5
+    assert 1000 * np.abs(sil.motion.mean(axis=0)).max() < 3.5         # a small offset (2.7)
 
 
 @pytest.mark.real

@@ -214,46 +214,63 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
                 pool = pools[split]
                 n = min(want[split], len(pool))
                 for uid in sorted(rng.choice(pool, size=n, replace=False).tolist()):
-                    sentence = str(meta["utterances"][uid].get("sentence", uid))
-                    sid = L.sequence_id(name, sentence)
-                    v = L.read_vertices(src / L.VERTICES_DIR / f"{uid}.npy", len(template))
-                    L.write_vertices(tmp / L.VERTICES_DIR / f"{sid}.npy",
-                                     template + transform_motion(v - template, style, field))
-                    _link(src / L.WAV_DIR / f"{uid}.wav", tmp / L.WAV_DIR / f"{sid}.wav")
-                    if has_phones and (src / L.PHONEMES_DIR / f"{uid}.json").is_file():
-                        _link(src / L.PHONEMES_DIR / f"{uid}.json",
-                              tmp / L.PHONEMES_DIR / f"{sid}.json")
-                    utterances[sid] = {"subject": name, "sentence": sentence, "split": split,
-                                       "source_utterance": uid,
-                                       "frames": int(meta["utterances"][uid].get("frames", 0))
-                                       or int(v.shape[0])}
+                    sid, info = _write_utterance(src, tmp, meta, uid, name, split, template,
+                                                 style, field, has_phones)
+                    utterances[sid] = info
                     splits[split].append(sid)
             if progress is not None:
                 progress("speakers", k + 1, speakers)
         L.write_templates(tmp / L.TEMPLATES, {n: template.astype(np.float32) for n in names})
         L.write_faces(tmp, fm.faces, fm.arrays.template)
-        files = {"wav": L.WAV_DIR, "vertices": L.VERTICES_DIR, "templates": L.TEMPLATES,
-                 "faces": L.FACES, "template_mesh": L.TEMPLATE_OBJ}
-        if has_phones:
-            files["phonemes"] = L.PHONEMES_DIR
-        from ...reconstruction.reconstruct import tool_version
-
-        L.write_json(tmp / L.METADATA, {
-            "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "pseudo-speakers",
-            "generator": {"name": GENERATOR, "version": GENERATOR_VERSION,
-                          "tool_version": tool_version(), "seed": seed},
-            "source": os.fspath(src), "dataset": meta.get("dataset", "pseudo-speakers"),
-            "fps": float(meta["fps"]), "units": meta["units"],
-            "sample_rate": meta["sample_rate"], "face_model": fmeta, "files": files,
-            "subjects": {"train": names, "unseen": []},
-            "transform": "motion' = S ⊙ (G_σ * motion); S from lower/upper amplitude, "
-                         "lower-face width and left/right asymmetry on smooth region masks",
-            "ranges": asdict(ranges),
-            "speakers": {n: {"seen": True, "source_subject": subject, "style": asdict(s)}
-                         for n, s in zip(names, styles, strict=True)},
-            "splits": splits, "utterances": utterances,
-        })
+        L.write_json(tmp / L.METADATA, _metadata(
+            src, meta, seed, ranges, has_phones, dict(zip(names, styles, strict=True)), subject,
+            splits, utterances))
     return out
+
+
+def _write_utterance(src: Path, tmp: Path, meta: dict[str, Any], uid: str, name: str,
+                     split: str, template: np.ndarray, style: PseudoStyle, field: np.ndarray,
+                     has_phones: bool) -> tuple[str, dict[str, Any]]:
+    """Write source utterance ``uid`` as pseudo-speaker ``name``'s: transformed vertices,
+    linked audio and phones. Returns (sequence id, its ``utterances`` entry)."""
+    sentence = str(meta["utterances"][uid].get("sentence", uid))
+    sid = L.sequence_id(name, sentence)
+    v = L.read_vertices(src / L.VERTICES_DIR / f"{uid}.npy", len(template))
+    L.write_vertices(tmp / L.VERTICES_DIR / f"{sid}.npy",
+                     template + transform_motion(v - template, style, field))
+    _link(src / L.WAV_DIR / f"{uid}.wav", tmp / L.WAV_DIR / f"{sid}.wav")
+    if has_phones and (src / L.PHONEMES_DIR / f"{uid}.json").is_file():
+        _link(src / L.PHONEMES_DIR / f"{uid}.json", tmp / L.PHONEMES_DIR / f"{sid}.json")
+    return sid, {"subject": name, "sentence": sentence, "split": split,
+                 "source_utterance": uid,
+                 "frames": int(meta["utterances"][uid].get("frames", 0)) or int(v.shape[0])}
+
+
+def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
+              has_phones: bool, styles: dict[str, PseudoStyle], subject: str,
+              splits: dict[str, list[str]], utterances: dict[str, Any]) -> dict[str, Any]:
+    """``metadata.json`` of a pseudo-speaker corpus (docs/corpus.md)."""
+    from ...reconstruction.reconstruct import tool_version
+
+    files = {"wav": L.WAV_DIR, "vertices": L.VERTICES_DIR, "templates": L.TEMPLATES,
+             "faces": L.FACES, "template_mesh": L.TEMPLATE_OBJ}
+    if has_phones:
+        files["phonemes"] = L.PHONEMES_DIR
+    return {
+        "format": L.FORMAT, "version": L.FORMAT_VERSION, "kind": "pseudo-speakers",
+        "generator": {"name": GENERATOR, "version": GENERATOR_VERSION,
+                      "tool_version": tool_version(), "seed": seed},
+        "source": os.fspath(src), "dataset": meta.get("dataset", "pseudo-speakers"),
+        "fps": float(meta["fps"]), "units": meta["units"],
+        "sample_rate": meta["sample_rate"], "face_model": meta.get("face_model", {}),
+        "files": files, "subjects": {"train": list(styles), "unseen": []},
+        "transform": "motion' = S ⊙ (G_σ * motion); S from lower/upper amplitude, "
+                     "lower-face width and left/right asymmetry on smooth region masks",
+        "ranges": asdict(ranges),
+        "speakers": {n: {"seen": True, "source_subject": subject, "style": asdict(s)}
+                     for n, s in styles.items()},
+        "splits": splits, "utterances": utterances,
+    }
 
 
 __all__ = ["PseudoRanges", "PseudoStyle", "corpus_pseudo_speakers", "draw_styles",
