@@ -47,7 +47,7 @@ from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
 from stylespeaker.adapt.inspect import inspect_styles
 from stylespeaker.model import metrics as M
-from stylespeaker.model.corpus.pseudo_speakers import LOWER_REGIONS, UPPER_REGIONS, smooth_mask
+from stylespeaker.model.corpus.pseudo_speakers import region_masks
 from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.video import extract_audio
@@ -122,9 +122,7 @@ class Baseline:
     [0.25, 4]; *rest* also replaces m0's per-vertex mean by the reference's."""
 
     def __init__(self, fm: Any, lm: Any) -> None:
-        self.masks = [smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in regs])),
-                                  fm.faces, fm.num_vertices)
-                      for regs in (LOWER_REGIONS, UPPER_REGIONS)]
+        self.masks = list(region_masks(fm))
         self.lm = lm
         self.mean_style = lm.checkpoint.centres.double().mean(0).numpy()
 

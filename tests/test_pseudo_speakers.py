@@ -27,11 +27,7 @@ def fm():
 
 @pytest.fixture(scope="module")
 def masks(fm):
-    lower = P.smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in P.LOWER_REGIONS])),
-                          fm.faces, fm.num_vertices)
-    upper = P.smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in P.UPPER_REGIONS])),
-                          fm.faces, fm.num_vertices)
-    return lower, upper
+    return P.region_masks(fm)
 
 
 def _clip(fm, n: int, phase: float) -> np.ndarray:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stylespeaker.model.corpus.pseudo_speakers import LOWER_REGIONS, UPPER_REGIONS, smooth_mask
+from stylespeaker.model.corpus.pseudo_speakers import region_masks
 from stylespeaker.reconstruction.face_model import load_face_model
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "real_media_check.py"
@@ -25,8 +25,7 @@ _spec.loader.exec_module(rm)
 def baseline():
     fm = load_face_model()
     b = object.__new__(rm.Baseline)          # no model needed for adapt()
-    b.masks = [smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in regs])),
-                           fm.faces, fm.num_vertices) for regs in (LOWER_REGIONS, UPPER_REGIONS)]
+    b.masks = list(region_masks(fm))
     return b, fm
 
 

@@ -107,6 +107,14 @@ def smooth_mask(indices: np.ndarray, faces: np.ndarray, num_vertices: int,
     return m
 
 
+def region_masks(face_model: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper): :func:`smooth_mask` of :data:`LOWER_REGIONS` and :data:`UPPER_REGIONS`
+    of ``face_model``, (V,) each."""
+    return tuple(smooth_mask(np.unique(np.concatenate([face_model.regions[r] for r in regs])),
+                             face_model.faces, face_model.num_vertices)
+                 for regs in (LOWER_REGIONS, UPPER_REGIONS))
+
+
 def scale_field(style: PseudoStyle, template: np.ndarray, lower: np.ndarray,
                 upper: np.ndarray) -> np.ndarray:
     """Per-vertex, per-axis factors S (V, 3) of ``style``.
@@ -192,10 +200,7 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
         raise InputError(src / L.METADATA, "not made with this project's face model (its "
                                            "regions are needed)")
     template = L.read_templates(src / L.TEMPLATES)[subject].astype(np.float64)
-    lower = smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in LOWER_REGIONS])),
-                        fm.faces, fm.num_vertices)
-    upper = smooth_mask(np.unique(np.concatenate([fm.regions[r] for r in UPPER_REGIONS])),
-                        fm.faces, fm.num_vertices)
+    lower, upper = region_masks(fm)
     rng = np.random.default_rng(seed)
     styles = draw_styles(speakers, rng, ranges)
     pools = {s: sorted(meta["splits"].get(s, [])) for s in ("train", "val")}
@@ -274,4 +279,4 @@ def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
 
 
 __all__ = ["PseudoRanges", "PseudoStyle", "corpus_pseudo_speakers", "draw_styles",
-           "gaussian_smooth", "scale_field", "smooth_mask", "transform_motion"]
+           "gaussian_smooth", "region_masks", "scale_field", "smooth_mask", "transform_motion"]
