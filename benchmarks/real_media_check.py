@@ -28,6 +28,7 @@ clips are 1.5–5 s, far below the 60 s reference window); a clip with fewer tha
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import subprocess
 import sys
@@ -46,11 +47,14 @@ from lipsync_check import grid_s1_validation_ids
 from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
 from stylespeaker.adapt.inspect import inspect_styles
+from stylespeaker.adapt.sync import estimate_av_offset
 from stylespeaker.model import metrics as M
 from stylespeaker.model.corpus.pseudo_speakers import region_masks
 from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.video import extract_audio
+
+REAL_ALIGN = _bench.REAL / "align"
 
 SEEN_CLIPS = ("grid_bbaf2n.mpg",)
 """Clips of ``real/video`` by the training speaker (``../shared/data/real/README.md``: grid_bbaf2n
@@ -90,22 +94,54 @@ class Case:
     reference: np.ndarray      # (T_r, V, 3) motion of the first half
     speech: Audio
     truth: Any                 # MeshSequence of the second half
+    offset_frames: int = 0     # the audio's offset removed (> 0: the file's audio is late)
+    bilabial_offset: int | None = None   # the forced alignment's check of it (model-free)
 
 
-def split_clip(video: Path, name: str, group: str, lm: Any) -> Case | None:
-    """First half → style, second half → speech + truth; None for a too-short clip."""
+def bilabial_offset(video: Path, seq: Any, max_frames: int = 12) -> int | None:
+    """A model-free check of the AV offset: the shift k (frames; > 0 = audio late) at which the
+    reconstruction's mouth is most closed during the forced alignment's /p b m/ phones
+    (``real/align/<clip>.json``, made from the audio alone); None without an alignment."""
+    path = REAL_ALIGN / f"{video.stem}.json"
+    if not path.is_file():
+        return None
+    phones = [(s, e) for p, s, e in json.loads(path.read_text())["phones"]
+              if p in ("P", "B", "M")]
+    g = gap(seq.vertices)
+    best: tuple[float, int] | None = None
+    for k in range(-max_frames, max_frames + 1):
+        mins = []
+        for s, e in phones:   # the phone heard at [s, e] was seen k frames earlier
+            a, b = int(s * seq.fps) - k, int(np.ceil(e * seq.fps)) - k
+            a, b = max(a, 0), min(b, len(g))
+            if b > a:
+                mins.append(g[a:b].min())
+        if mins and (best is None or np.mean(mins) < best[0]):
+            best = (float(np.mean(mins)), k)
+    return None if best is None else best[1]
+
+
+def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True) -> Case | None:
+    """First half → style, second half → speech + truth; None for a too-short clip.
+
+    ``sync``: the audio–video offset of the whole clip (:func:`estimate_av_offset`, the
+    mean training style as the lip reader, so no style being compared has a say) is removed
+    from the second half's speech; False scores the file as it is."""
     seq = _bench.reconstruct(video, 30.0)
     half = seq.num_frames // 2
     if half < MIN_REFERENCE_FRAMES:
         return None
     first, second = seq.slice(0, half), seq.slice(half, seq.num_frames)
     samples, sr = extract_audio(video, sr=16000)
-    # extract_audio starts at the container's time 0, as the reconstruction's frame 0 does
-    start = int(round(half / seq.fps * sr))
+    k = estimate_av_offset(seq, samples, sr, lm).frames if sync else 0
+    # extract_audio starts at the container's time 0, as the reconstruction's frame 0 does;
+    # frame t of the video is heard at (t + k) / fps
+    start = max(0, int(round((half + k) / seq.fps * sr)))
     speech = Audio(samples=samples[start:start + int(round(second.duration * sr))],
                    sample_rate=sr, source=str(video))
     style = extract_style([first], lm, name=name)
-    return Case(name, group, style, first.vertices - first.template, speech, second)
+    return Case(name, group, style, first.vertices - first.template, speech, second, k,
+                bilabial_offset(video, seq))
 
 
 def group_of(name: str) -> str:
@@ -163,6 +199,7 @@ def score(case: Case, styles: list[Any], lm: Any, lips: np.ndarray,
     T = min(m0.num_frames, gt.num_frames)
     m0m = m0.vertices[:T] - m0.template
     row = {"clip": case.name, "group": case.group, "frames": gt.num_frames,
+           "av_offset_frames": case.offset_frames, "bilabial_offset": case.bilabial_offset,
            "reference_frames": int(case.reference.shape[0]),
            "own_lve_mm": lves[0], "other_lve_mm": float(np.mean(lves[1:])),
            "own_rank": 1 + int(sum(v < lves[0] for v in lves[1:])), "references": len(lves),
@@ -246,6 +283,20 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "baseline_rest_lve_mm": mean("baseline_rest_lve_mm")}
 
 
+def group_table(groups: dict[str, Any], s: dict[str, Any]) -> list[str]:
+    """The per-group means as markdown table lines (the 12 real clips last)."""
+    lines = ["| group | clips | LVE own | LVE other | own below other | own better | "
+             "best quarter | baseline amp. | baseline + rest | gap r own | loudness r |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for g, x in list(groups.items()) + [(f"**all {s['clips']} real clips**", s)]:
+        lines.append(f"| {g} | {x['clips']} | {x['own_lve_mm']:.2f} | {x['other_lve_mm']:.2f} "
+                     f"| {x['own_below_other']:.1%} | {x['own_better']}/{x['clips']} | "
+                     f"{x['best_quarter']}/{x['clips']} | {x['baseline_amplitude_lve_mm']:.2f} "
+                     f"| {x['baseline_rest_lve_mm']:.2f} | {x['own_gap_r']:.3f} | "
+                     f"{x['loudness_gap_r']:.3f} |")
+    return lines
+
+
 def markdown(res: dict[str, Any]) -> str:
     s, sp = res["summary"], res["style_space"]
     lines = ["# Style from real video", "",
@@ -265,25 +316,30 @@ def markdown(res: dict[str, Any]) -> str:
              f"{2 * MIN_REFERENCE_FRAMES} frames are skipped"
              + (f" ({', '.join(res['skipped'])})" if res["skipped"] else " (none were)") + ".",
              "",
-             "| clip | frames | LVE own | LVE other | own rank | mean style | baseline amp. | "
-             "baseline + rest | gap r own | loudness r |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "",
+             "Audio–video offset: each clip's offset is found once with `adapt.sync."
+             "estimate_av_offset` (the model with the *mean training style* as the lip reader, "
+             "searched over ±400 ms, so none of the compared styles has a say) and removed from "
+             "the second half's speech (*AV offset*: frames at 30 fps, > 0 = the file's audio "
+             "is late). The MEAD samples' audio is 5 frames (167 ms) behind their picture; "
+             "scored as the files are, every style is out of step with the truth there. A "
+             "model-free check where `real/align` has the clip's phones: the shift at which "
+             "the reconstructed mouth is most closed during the forced alignment's /p b m/ "
+             "(*/p b m/ check*). The uncorrected results follow the bars.",
+             "",
+             "| clip | frames | AV offset | /p b m/ check | LVE own | LVE other | own rank | "
+             "mean style | baseline amp. | baseline + rest | gap r own | loudness r |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        lines.append(f"| {r['clip']} | {r['frames']} | {r['own_lve_mm']:.2f} | "
+        b = r["bilabial_offset"]
+        lines.append(f"| {r['clip']} | {r['frames']} | {r['av_offset_frames']:+d} | "
+                     f"{'–' if b is None else f'{b:+d}'} | "
+                     f"{r['own_lve_mm']:.2f} | "
                      f"{r['other_lve_mm']:.2f} | {r['own_rank']}/{r['references']} | "
                      f"{r['mean_style_lve_mm']:.2f} | {r['baseline_amplitude_lve_mm']:.2f} | "
                      f"{r['baseline_rest_lve_mm']:.2f} | {r['own_gap_r']:.3f} | "
                      f"{r['loudness_gap_r']:.3f} |")
-    lines += ["", "Per group (means):", "",
-              "| group | clips | LVE own | LVE other | own below other | own better | "
-              "best quarter | baseline amp. | baseline + rest | gap r own | loudness r |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for g, x in list(res["groups"].items()) + [("**all 12 real clips**", s)]:
-        lines.append(f"| {g} | {x['clips']} | {x['own_lve_mm']:.2f} | {x['other_lve_mm']:.2f} "
-                     f"| {x['own_below_other']:.1%} | {x['own_better']}/{x['clips']} | "
-                     f"{x['best_quarter']}/{x['clips']} | {x['baseline_amplitude_lve_mm']:.2f} "
-                     f"| {x['baseline_rest_lve_mm']:.2f} | {x['own_gap_r']:.3f} | "
-                     f"{x['loudness_gap_r']:.3f} |")
+    lines += ["", "Per group (means):", "", *group_table(res["groups"], s)]
     b = res["bars"]
 
     def met(k: str) -> str:
@@ -311,7 +367,21 @@ def markdown(res: dict[str, Any]) -> str:
               f"primitives: {sp['spread_ratio']:.0%}, {len(sp['real_dominant_primitives'])} "
               f"({sp['real_dominant_primitives']}) — {met('spread')}",
               f"- (issue 6) mean inner-lip gap r ≥ 0.35: {s['own_gap_r']:.3f} — "
-              f"{met('gap_r')}", "",
+              f"{met('gap_r')}", ""]
+    un = res["unsynced"]
+    us, ub = un["summary"], un["bars"]
+    lines += ["### As the files are (no offset removed)", "",
+              "Per clip own / other LVE, own rank: " + "; ".join(
+                  f"{r['clip']} {r['own_lve_mm']:.2f} / {r['other_lve_mm']:.2f}, "
+                  f"{r['own_rank']}" for r in un["rows"]) + ".", "",
+              *group_table(un["groups"], us), "",
+              f"Bars as the files are: own {us['own_below_other']:.1%} below other ("
+              f"{'met' if ub['own_5pct_below_other'] else 'not met'}), best quarter "
+              f"{us['best_quarter']}/{us['clips']} ("
+              f"{'met' if ub['best_quarter'] else 'not met'}), baselines "
+              f"{us['baseline_amplitude_lve_mm']:.2f} / {us['baseline_rest_lve_mm']:.2f} vs own "
+              f"{us['own_lve_mm']:.2f} mm ({'met' if ub['beats_baseline'] else 'not met'}), "
+              f"gap r {us['own_gap_r']:.3f}.", "",
               "## The real references in style space (`inspect`)", "",
               f"S_r of the {len(sp['references'])} real references: mean norm "
               f"{sp['real_norm']:.2f} (the {res['num_centres']} training centres μ: "
@@ -337,6 +407,52 @@ def markdown(res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def prepare(clips: list[Path], seen_ids: list[str], lm: Any, sync: bool
+            ) -> tuple[list[Case], list[Case], list[str]]:
+    """The real clips' and the held-out grid_s1 sentences' cases, and the skipped names."""
+    cases, seen, skipped = [], [], []
+    for clip in clips:
+        c = split_clip(clip, clip.name, group_of(clip.name), lm, sync)
+        (cases.append(c) if c is not None else skipped.append(clip.name))
+    for cid in seen_ids:
+        c = split_clip(_bench.GRID_S1 / "video" / f"{cid}.mpg", f"s1_{cid}", "grid_s1 (seen)",
+                       lm, sync)
+        (seen.append(c) if c is not None else skipped.append(f"s1_{cid}"))
+    return cases, seen, skipped
+
+
+def score_all(cases: list[Case], seen: list[Case], lm: Any, lips: np.ndarray,
+              baseline: Baseline) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Rows of the real clips (the others' styles as the others) and of the seen sentences
+    (the real clips' styles as the others)."""
+    rows = [score(c, [c.style, *[o.style for o in cases if o is not c]], lm, lips, baseline)
+            for c in cases]
+    seen_rows = [score(c, [c.style, *[o.style for o in cases]], lm, lips, baseline)
+                 for c in seen]
+    return rows, seen_rows
+
+
+def group_summaries(rows: list[dict[str, Any]], seen_rows: list[dict[str, Any]]
+                    ) -> dict[str, Any]:
+    groups: dict[str, Any] = {}
+    for g in ("GRID", "MEAD", "web"):
+        sel = [r for r in rows if r["group"] == g]
+        if sel:
+            groups[g] = summary(sel)
+    if seen_rows:
+        groups["grid_s1 held-out (seen)"] = summary(seen_rows)
+    return groups
+
+
+def bars_of(s: dict[str, Any], sp: dict[str, Any]) -> dict[str, bool]:
+    return {"own_5pct_below_other": s["own_below_other"] >= 0.05,
+            "best_quarter": s["best_quarter"] * 2 >= s["clips"],
+            "beats_baseline": s["own_lve_mm"] < min(s["baseline_amplitude_lve_mm"],
+                                                    s["baseline_rest_lve_mm"]),
+            "spread": sp["spread_ratio"] >= 0.7 and len(sp["real_dominant_primitives"]) > 2,
+            "gap_r": s["own_gap_r"] >= 0.35}
+
+
 def main() -> None:
     ap = _bench.parser(__doc__, out=_bench.DOCS, checkpoint=True)
     ap.add_argument("--grid-s1", type=int, default=50,
@@ -351,44 +467,29 @@ def main() -> None:
     baseline = Baseline(fm, lm)
     t0 = time.time()
     clips = _bench.real_clips()
-    cases, skipped = [], []
-    for clip in clips:
-        c = split_clip(clip, clip.name, group_of(clip.name), lm)
-        (cases.append(c) if c is not None else skipped.append(clip.name))
-    seen = []
-    for cid in grid_s1_validation_ids()[: args.grid_s1]:
-        c = split_clip(_bench.GRID_S1 / "video" / f"{cid}.mpg", f"s1_{cid}", "grid_s1 (seen)",
-                       lm)
-        (seen.append(c) if c is not None else skipped.append(f"s1_{cid}"))
+    seen_ids = grid_s1_validation_ids()[: args.grid_s1]
+    cases, seen, skipped = prepare(clips, seen_ids, lm, sync=True)
     t_prep = time.time() - t0
-    rows = []
-    for c in cases:
-        others = [o.style for o in cases if o is not c]
-        rows.append(score(c, [c.style, *others], lm, lips, baseline))
-    seen_rows = [score(c, [c.style, *[o.style for o in cases]], lm, lips, baseline)
-                 for c in seen]
-    groups: dict[str, Any] = {}
-    for g in ("GRID", "MEAD", "web"):
-        sel = [r for r in rows if r["group"] == g]
-        if sel:
-            groups[g] = summary(sel)
-    if seen_rows:
-        groups["grid_s1 held-out (seen)"] = summary(seen_rows)
+    rows, seen_rows = score_all(cases, seen, lm, lips, baseline)
+    groups = group_summaries(rows, seen_rows)
     s = summary(rows)
     sp = style_space(cases, lm)
     quarter = max(1, len(cases) // 4)
-    bars = {"own_5pct_below_other": s["own_below_other"] >= 0.05,
-            "best_quarter": s["best_quarter"] * 2 >= s["clips"],
-            "beats_baseline": s["own_lve_mm"] < min(s["baseline_amplitude_lve_mm"],
-                                                    s["baseline_rest_lve_mm"]),
-            "spread": sp["spread_ratio"] >= 0.7 and len(sp["real_dominant_primitives"]) > 2,
-            "gap_r": s["own_gap_r"] >= 0.35}
+    bars = bars_of(s, sp)
+    # the same with the files' audio as it is (no offset removed): given beside
+    raw_cases, raw_seen, _ = prepare(clips, seen_ids, lm, sync=False)
+    raw_rows, raw_seen_rows = score_all(raw_cases, raw_seen, lm, lips, baseline)
+    unsynced = {"groups": group_summaries(raw_rows, raw_seen_rows), "summary": summary(
+        raw_rows), "bars": bars_of(summary(raw_rows), sp),
+        "rows": [{k: r[k] for k in ("clip", "own_lve_mm", "other_lve_mm", "own_rank")}
+                 for r in raw_rows]}
     timing = {"reconstruct+extract_s": t_prep, "score_s": time.time() - t0 - t_prep}
     if not args.no_cli:
         timing.update(cli_commands(clips[-1], args.checkpoint))
     res = {"date": _bench.timestamp(), "checkpoint": args.checkpoint,
            "machine": f"{_bench.machine_torch()}, 1 thread", "rows": rows + seen_rows,
            "groups": groups, "summary": s, "bars": bars, "style_space": sp,
+           "unsynced": unsynced,
            "quarter_rank": quarter, "num_centres": int(len(lm.checkpoint.speakers)),
            "skipped": skipped, "timing_s": timing, "cli_clip": clips[-1].name,
            "recon_cache": bool(os.environ.get(_bench.RECON_CACHE_ENV)),
