@@ -709,6 +709,74 @@ def inspect(
             typer.echo(f"wrote {plot}")
 
 
+@app.command("av-offset", epilog="Examples:\n\n  stylespeaker av-offset talk.mp4\n\n  "
+             "stylespeaker av-offset talk.mp4 --fix-audio talk_synced.wav\n\n  stylespeaker "
+             "av-offset talk.npz --audio talk.mp4 --json")
+@cli_errors
+def av_offset_cmd(
+    video: Annotated[Path, typer.Argument(help="A talking video, or its reconstruction "
+                                          "(.npz, then --audio).")],
+    audio: Annotated[Path | None, typer.Option("--audio", help="The audio (or the video it "
+                                               "came from); default: VIDEO's own.")] = None,
+    max_offset_ms: Annotated[float, typer.Option("--max-offset-ms", help="Largest offset "
+                                                 "searched, either way.")] = 400.0,
+    fix_audio: Annotated[Path | None, typer.Option("--fix-audio", help="Write the audio "
+                                                   "shifted into sync (.wav).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    checkpoint: CheckpointOpt = None,
+    device: Device = "auto",
+    quiet: Quiet = False,
+    force: Force = False,
+) -> None:
+    """Find how far a talking video's audio is out of sync with its picture (the model reads
+    the lips from the audio; its inner-lip gap is matched against the reconstruction's)."""
+    import json
+
+    import soundfile as sf
+
+    from stylespeaker.adapt.extract import load_model
+    from stylespeaker.adapt.sync import estimate_av_offset
+    from stylespeaker.common.fileio import atomic_path, check_output
+    from stylespeaker.reconstruction.mesh_sequence import load_mesh_sequence
+    from stylespeaker.reconstruction.video import extract_audio
+
+    if fix_audio is not None:
+        if fix_audio.suffix.lower() != ".wav":
+            raise InputError(fix_audio, "--fix-audio must be a .wav file")
+        check_output(fix_audio, force)
+    if max_offset_ms <= 0:
+        raise InputError("--max-offset-ms", f"must be positive, got {max_offset_ms:g}")
+    is_npz = video.suffix.lower() == ".npz"
+    if is_npz and audio is None:
+        raise InputError(video, "a reconstruction has no audio: give --audio")
+    im = load_model(checkpoint_or_default(checkpoint), resolve_device(device))
+    samples, sr = extract_audio(audio if audio is not None else video, sr=im.sample_rate)
+    if is_npz:
+        seq = load_mesh_sequence(video)
+    else:
+        from stylespeaker.reconstruction.reconstruct import reconstruct_video
+
+        with _progress(quiet, "reconstructing") as cb:
+            seq, _ = reconstruct_video(video, fps=im.fps, device=im.device,
+                                       progress=_stage_progress(cb))
+    off = estimate_av_offset(seq, samples, sr, im, max_offset_s=max_offset_ms / 1000)
+    if fix_audio is not None:
+        with atomic_path(fix_audio, force) as tmp:
+            sf.write(tmp, off.align(samples, sr), sr, subtype="FLOAT", format="WAV")
+    if json_out:
+        typer.echo(json.dumps({"video": str(video), "offset_s": off.offset_s,
+                               "frames": off.frames, "fps": off.fps, "r": off.r,
+                               "r_zero": off.r_zero}))
+    elif not quiet:
+        ms = 1000 * off.offset_s
+        how = "in sync" if off.frames == 0 else \
+            f"audio {abs(ms):.0f} ms {'late' if ms > 0 else 'early'}"
+        typer.echo(f"{video}: {how} ({off.frames:+d} frames at {off.fps:g} fps); lip-gap r "
+                   f"{off.r:.2f} there, {off.r_zero:.2f} at 0")
+        if fix_audio is not None:
+            typer.echo(f"wrote {fix_audio}")
+
+
 corpus_app = typer.Typer(help="Build training corpora (synthetic, or from talking videos).",
                          no_args_is_help=True)
 app.add_typer(corpus_app, name="corpus")

@@ -84,8 +84,8 @@ def test_bad_inputs(model, talk):
                          meta={"source": "still.npz"})
     with pytest.raises(InputError, match="still.npz: no lip motion"):
         estimate_av_offset(still, x, model.sample_rate, model)
-    other = MeshSequence(vertices=seq.vertices[:, :100], faces=np.zeros((0, 3), np.int32), fps=seq.fps,
-                         template=seq.template[:100])
+    other = MeshSequence(vertices=seq.vertices[:, :100], faces=np.zeros((0, 3), np.int32),
+                         fps=seq.fps, template=seq.template[:100])
     with pytest.raises(InputError, match="100 vertices"):
         estimate_av_offset(other, x, model.sample_rate, model)
 
@@ -108,3 +108,30 @@ def test_real_videos(model, real_dir):
     assert 4 <= found["mead_m003.mp4"].frames <= 6
     assert found["mead_m003.mp4"].r > found["mead_m003.mp4"].r_zero + 0.3
     assert abs(found["grid_brbk7n.mpg"].frames) <= 1
+
+
+def test_cli(model, talk, tmp_path):
+    import json
+
+    import soundfile as sf
+    from typer.testing import CliRunner
+
+    from stylespeaker.cli.main import app
+
+    seq, x = talk
+    seq.save(tmp_path / "talk.npz")
+    n = int(round(5 / model.fps * model.sample_rate))
+    sf.write(tmp_path / "late.wav", np.concatenate([np.zeros(n, x.dtype), x]),
+             model.sample_rate)
+    r = CliRunner().invoke(app, ["av-offset", str(tmp_path / "talk.npz"), "--audio",
+                                 str(tmp_path / "late.wav"), "--fix-audio",
+                                 str(tmp_path / "fixed.wav"), "--json", "--device", "cpu"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.output.strip().splitlines()[-1])
+    assert out["frames"] == 5 and abs(out["offset_s"] - 5 / model.fps) < 1e-9
+    r = CliRunner().invoke(app, ["av-offset", str(tmp_path / "talk.npz"), "--audio",
+                                 str(tmp_path / "fixed.wav"), "--device", "cpu"])
+    assert r.exit_code == 0 and "in sync (+0 frames at 30 fps)" in r.output
+    r = CliRunner().invoke(app, ["av-offset", str(tmp_path / "talk.npz")])
+    assert r.exit_code == 1 and "talk.npz: a reconstruction has no audio" in r.output
+    assert "Traceback" not in r.output
