@@ -364,7 +364,12 @@ def markdown(res: dict[str, Any]) -> str:
               f"{s['own_lve_mm']:.2f} mm vs amplitude {s['baseline_amplitude_lve_mm']:.2f} / "
               f"+ rest {s['baseline_rest_lve_mm']:.2f} mm — {met('beats_baseline')}",
               f"- real styles spread ≥ 70 % of the training speakers', > 2 dominant "
-              f"primitives: {sp['spread_ratio']:.0%}, {len(sp['real_dominant_primitives'])} "
+              f"primitives: {sp['spread_ratio']:.0%} of all {res['num_centres']} training "
+              f"speakers' centres" + (
+                  f" ({sp['real_pairwise'] / sp['synthetic_centre_pairwise']:.0%} of the "
+                  "synthetic speakers' alone; the bar is read against all)"
+                  if sp["synthetic_centre_pairwise"] else "")
+              + f", {len(sp['real_dominant_primitives'])} "
               f"({sp['real_dominant_primitives']}) — {met('spread')}",
               f"- (issue 6) mean inner-lip gap r ≥ 0.35: {s['own_gap_r']:.3f} — "
               f"{met('gap_r')}", ""]
