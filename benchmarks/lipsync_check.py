@@ -239,8 +239,18 @@ def video_row(ctx: Context, clip: Path) -> dict[str, Any]:
                    source=str(clip))
     style = extract_style([seq.slice(0, seq.num_frames // 2)], ctx.lm, name=clip.stem)
     phones, source = video_phones(clip)
-    row = score_against(ctx, ctx.animate(speech, style), seq, speech, phones)
+    pred = ctx.animate(speech, style)
+    row = score_against(ctx, pred, seq, speech, phones)
     row.update(clip=clip.name, phones=source)
+    # the same gap r with the file's audio–video offset removed (adapt.sync; mean style)
+    from stylespeaker.adapt.sync import estimate_av_offset
+
+    k = estimate_av_offset(seq, samples, sr, ctx.lm).frames
+    t = min(pred.num_frames, seq.num_frames)
+    o_pred = opening_mm(pred.vertices[:t], pred.template, ctx.scale)
+    o_gt = opening_mm(seq.vertices[:t], seq.template, ctx.scale)
+    lo, hi = max(0, -k), min(t, t - k)   # video frame i ↔ audio-driven frame i + k
+    row.update(av_offset_frames=k, gap_r_synced=pearson(o_pred[lo + k:hi + k], o_gt[lo:hi]))
     if clip.stem.startswith("grid_"):
         row["sentence"] = " ".join(decode_grid_name(clip.stem))
     return row
@@ -324,6 +334,7 @@ def bars(groups: dict[str, dict[str, Any]], rows: Sequence[dict[str, Any]]) -> d
     video = [r for r in rows if r["group"] in VIDEO_GROUPS]
     gap_r = float(np.nanmean([r["gap_r"] for r in video]))
     loud_r = float(np.nanmean([r["loudness_r"] for r in video]))
+    synced = [r["gap_r_synced"] for r in video if "gap_r_synced" in r]
     held = groups.get("grid_s1_heldout", {})
     return {
         "closure_abs_per_group": {g: {"value": s["model"]["closure_abs"],
@@ -331,6 +342,10 @@ def bars(groups: dict[str, dict[str, Any]], rows: Sequence[dict[str, Any]]) -> d
                                   for g, s in groups.items() if s["model"]["bilabials"]},
         "gap_r_over_video_clips": {"clips": len(video), "gap_r": gap_r, "loudness_r": loud_r,
                                    "needed": loud_r + BAR_GAP_MARGIN,
+                                   "gap_r_synced": float(np.nanmean(synced)) if synced
+                                   else float("nan"),
+                                   "av_offsets": {r["clip"]: r.get("av_offset_frames")
+                                                  for r in video},
                                    "met": bool(gap_r >= loud_r + BAR_GAP_MARGIN)},
         "heldout_gap_r": {"value": held.get("gap_r", float("nan")),
                           "met": bool(held.get("gap_r", 0.0) >= BAR_HELDOUT_GAP_R)},
@@ -443,7 +458,10 @@ def markdown(res: dict[str, Any]) -> str:
         f"of real/video: {gr['gap_r']:.3f} vs {gr['loudness_r']:.3f} + {BAR_GAP_MARGIN} = "
         f"{gr['needed']:.3f}: {'met' if gr['met'] else '**missed**'} (per group: " + "; ".join(
             f"{g} {gs['gap_r']:.3f} vs {gs['loudness_r']:.3f}"
-            for g, gs in res["groups"].items() if not np.isnan(gs["gap_r"])) + ").",
+            for g, gs in res["groups"].items() if not np.isnan(gs["gap_r"])) + "). With each "
+        "clip's audio–video offset removed (`adapt.sync`; offsets in frames: " + ", ".join(
+            f"{c} {k:+d}" for c, k in gr.get("av_offsets", {}).items() if k)
+        + f"; the others 0): gap r {_f(gr.get('gap_r_synced'), '.3f')}.",
         f"- held-out GRID s1 gap r ≥ {BAR_HELDOUT_GAP_R}: "
         f"{_f(b['heldout_gap_r']['value'], '.3f')}: "
         f"{'met' if b['heldout_gap_r']['met'] else '**missed**'}.",
