@@ -242,8 +242,8 @@ def video_row(ctx: Context, clip: Path) -> dict[str, Any]:
     pred = ctx.animate(speech, style)
     row = score_against(ctx, pred, seq, speech, phones)
     row.update(clip=clip.name, phones=source)
-    # the same gap r with the file's audio–video offset removed (adapt.sync; mean style)
-    from stylespeaker.adapt.sync import estimate_av_offset
+    # the same gap r with the file's audio–video offset removed (model.sync; mean style)
+    from stylespeaker.model.sync import estimate_av_offset
 
     k = estimate_av_offset(seq, samples, sr, ctx.lm).frames
     t = min(pred.num_frames, seq.num_frames)
@@ -459,7 +459,7 @@ def markdown(res: dict[str, Any]) -> str:
         f"{gr['needed']:.3f}: {'met' if gr['met'] else '**missed**'} (per group: " + "; ".join(
             f"{g} {gs['gap_r']:.3f} vs {gs['loudness_r']:.3f}"
             for g, gs in res["groups"].items() if not np.isnan(gs["gap_r"])) + "). With each "
-        "clip's audio–video offset removed (`adapt.sync`; offsets in frames: " + ", ".join(
+        "clip's audio–video offset removed (`model.sync`; offsets in frames: " + ", ".join(
             f"{c} {k:+d}" for c, k in gr.get("av_offsets", {}).items() if k)
         + f"; the others 0): gap r {_f(gr.get('gap_r_synced'), '.3f')}.",
         f"- held-out GRID s1 gap r ≥ {BAR_HELDOUT_GAP_R}: "

@@ -47,9 +47,9 @@ from lipsync_check import grid_s1_validation_ids
 from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import extract_style, load_model
 from stylespeaker.adapt.inspect import inspect_styles
-from stylespeaker.adapt.sync import estimate_av_offset
 from stylespeaker.model import metrics as M
 from stylespeaker.model.corpus.pseudo_speakers import region_masks
+from stylespeaker.model.sync import estimate_av_offset
 from stylespeaker.reconstruction.audio import Audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.video import extract_audio
@@ -317,7 +317,7 @@ def markdown(res: dict[str, Any]) -> str:
              + (f" ({', '.join(res['skipped'])})" if res["skipped"] else " (none were)") + ".",
              "",
              "",
-             "Audio–video offset: each clip's offset is found once with `adapt.sync."
+             "Audio–video offset: each clip's offset is found once with `model.sync."
              "estimate_av_offset` (the model with the *mean training style* as the lip reader, "
              "searched over ±400 ms, so none of the compared styles has a say) and removed from "
              "the second half's speech (*AV offset*: frames at 30 fps, > 0 = the file's audio "

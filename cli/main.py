@@ -735,8 +735,8 @@ def av_offset_cmd(
     import soundfile as sf
 
     from stylespeaker.adapt.extract import load_model
-    from stylespeaker.adapt.sync import estimate_av_offset
     from stylespeaker.common.fileio import atomic_path, check_output
+    from stylespeaker.model.sync import estimate_av_offset
     from stylespeaker.reconstruction.mesh_sequence import load_mesh_sequence
     from stylespeaker.reconstruction.video import extract_audio
 
@@ -835,6 +835,10 @@ def corpus_from_videos_cmd(
                                               "optional unseen.txt lists Test-B speakers.")],
     outdir: Annotated[Path, typer.Argument(help="Output folder.")],
     fps: Annotated[float, typer.Option("--fps", help="Motion frame rate.")] = 30.0,
+    av_sync: Annotated[bool, typer.Option(
+        "--av-sync", help="Find each clip's audio–video offset with --checkpoint (default: "
+        "the shipped model) and remove it from the clip's audio.")] = False,
+    checkpoint: CheckpointOpt = None,
     device: Device = "auto",
     quiet: Quiet = False,
     force: Force = False,
@@ -844,10 +848,14 @@ def corpus_from_videos_cmd(
     from stylespeaker.model.corpus.from_videos import corpus_from_videos
 
     check_fps(fps)
+    if checkpoint is not None and not av_sync:
+        raise InputError(checkpoint, "--checkpoint is only used with --av-sync")
+    dev = resolve_device(device)
     with _progress(quiet, "reconstructing clips") as cb:
-        out = corpus_from_videos(video_dir, outdir, fps=fps, force=force,
-                                 device=resolve_device(device),
-                                 progress=_stage_progress(cb))
+        out = corpus_from_videos(video_dir, outdir, fps=fps, force=force, device=dev,
+                                 progress=_stage_progress(cb),
+                                 av_sync=checkpoint_or_default(checkpoint) if av_sync
+                                 else None)
     if not quiet:
         typer.echo(f"wrote {out}")
 

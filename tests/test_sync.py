@@ -1,4 +1,4 @@
-"""Audio–video offset search (adapt/sync.py)."""
+"""Audio–video offset search (model/sync.py)."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 from conftest import needs_whisper
 
 from stylespeaker.adapt.extract import load_model
-from stylespeaker.adapt.sync import AVOffset, estimate_av_offset, lip_gap
 from stylespeaker.common.errors import InputError
 from stylespeaker.model.checkpoint import default_checkpoint
+from stylespeaker.model.sync import AVOffset, estimate_av_offset, lip_gap
 from stylespeaker.reconstruction.audio import load_audio
 from stylespeaker.reconstruction.face_model import load_face_model
 from stylespeaker.reconstruction.mesh_sequence import MeshSequence
@@ -135,3 +135,36 @@ def test_cli(model, talk, tmp_path):
     r = CliRunner().invoke(app, ["av-offset", str(tmp_path / "talk.npz")])
     assert r.exit_code == 1 and "talk.npz: a reconstruction has no audio" in r.output
     assert "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["corpus", "from-videos", str(tmp_path), str(tmp_path / "c"),
+                                 "--checkpoint", str(default_checkpoint())])
+    assert r.exit_code == 1 and "only used with --av-sync" in r.output
+    assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.real
+def test_corpus_from_videos_av_sync(model, real_dir, tmp_path):
+    """``corpus from-videos --av-sync``: the late MEAD clip's wav is moved into sync (its
+    first 167 ms cut, silence at the end), an in-sync GRID clip is left (within a frame)."""
+    from stylespeaker.model.corpus import layout as L
+    from stylespeaker.model.corpus.from_videos import aligned_audio, corpus_from_videos
+    from stylespeaker.model.datasets import open_dataset
+
+    vd = tmp_path / "videos" / "anna"
+    vd.mkdir(parents=True)
+    for n in ("mead_m003.mp4", "grid_brbk7n.mpg"):
+        (vd / n).symlink_to(real_dir / "video" / n)
+    root = corpus_from_videos(vd.parent, tmp_path / "corpus", device="cpu", av_sync=model)
+    ix = open_dataset(root)
+    meta = ix.metadata
+    assert meta["av_sync"]["sha256"] == model.checkpoint.sha256
+    u = meta["utterances"]
+    mead, grid = u["anna_mead-m003"], u["anna_grid-brbk7n"]
+    assert 4 / 30 - 1e-6 <= mead["av_offset_s"] <= 6 / 30 + 1e-6
+    assert abs(grid["av_offset_s"]) <= 1 / 30 + 1e-6
+    s = ix.load("anna_mead-m003")
+    raw, _ = aligned_audio(real_dir / "video" / "mead_m003.mp4", mead["frames"], 30.0)
+    k = round(mead["av_offset_s"] * L.SAMPLE_RATE)
+    assert len(s.audio) == len(raw)
+    np.testing.assert_allclose(s.audio[:4000], raw[k:k + 4000], atol=1e-4)   # PCM-16 wav
+    assert np.abs(s.audio[-k + 10:]).max() == 0

@@ -177,7 +177,7 @@ class _Clip:
 
 def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathLike[str],
                        fps: float = 30.0, force: bool = False, progress: Progress | None = None,
-                       device: str = "auto") -> Path:
+                       device: str = "auto", av_sync: Any = None) -> Path:
     """Build a corpus from ``VIDEO_DIR/<speaker>/<clip>.<ext>`` (``corpus from-videos``).
 
     Args:
@@ -187,6 +187,12 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
         force: replace an existing ``outdir``.
         progress: ``progress("clips", done, total)`` after each clip.
         device: front-end fit device (``auto``, ``cpu``, ``cuda``).
+        av_sync: None, or a checkpoint / InferenceModel: each clip's audio–video offset is then
+            found with it (:func:`~stylespeaker.model.sync.estimate_av_offset`) and removed
+            from the clip's wav (cut in front and padded at the end, or the reverse), so that
+            a video whose sound is late does not teach late lips; recorded per clip as
+            ``av_offset_s`` (null, with a warning, where the search cannot run: a clip under
+            1.4 s, a still mouth, silence).
 
     Returns:
         ``outdir``: ``wav/`` (16 kHz mono PCM-16, aligned to frame 0), ``vertices_npy/``
@@ -209,6 +215,10 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
     if len(set(subjects.values())) != len(subjects):
         raise InputError(vdir, "two speaker folder names map to the same subject name")
     fm = load_face_model()
+    if av_sync is not None:
+        from ..inference import InferenceModel
+
+        av_sync = InferenceModel.load(av_sync, device)
     total = sum(len(v) for v in clips.values())
     done = 0
     splits: dict[str, list[str]] = {s: [] for s in L.SPLITS}
@@ -222,7 +232,7 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
             subject = subjects[speaker]
             seen = speaker not in unseen
             recon = _reconstruct_speaker(tmp, files, subject, seen, fps, device, landmarker,
-                                         fm, progress, (done, total))
+                                         fm, progress, (done, total), av_sync)
             done += len(files)
             for c in recon:
                 splits[c.info["split"]].append(c.sid)
@@ -234,16 +244,19 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
         meta = _metadata(vdir, fps, fm, warnings, splits, speakers_meta, utterances,
                          [subjects[s] for s in clips if s not in unseen],
                          [subjects[s] for s in clips if s in unseen])
+        meta["av_sync"] = None if av_sync is None else {
+            "checkpoint": av_sync.name, "sha256": getattr(av_sync.checkpoint, "sha256", None)}
         L.write_json(tmp / L.METADATA, meta)
     return out
 
 
 def _reconstruct_speaker(tmp: Path, files: list[Path], subject: str, seen: bool, fps: float,
                          device: str, landmarker: Any, fm: Any, progress: Progress | None,
-                         count: tuple[int, int]) -> list[_Clip]:
+                         count: tuple[int, int], av_sync: Any = None) -> list[_Clip]:
     """Reconstruct one speaker's clips (sorted by name) and write their aligned wavs.
 
-    ``count``: (clips done before this speaker, all clips), for ``progress``.
+    ``count``: (clips done before this speaker, all clips), for ``progress``; ``av_sync``: an
+    InferenceModel that removes each clip's audio–video offset (:func:`_synced`), or None.
     """
     from ...reconstruction.reconstruct import reconstruct_video
 
@@ -258,6 +271,9 @@ def _reconstruct_speaker(tmp: Path, files: list[Path], subject: str, seen: bool,
         seq, rep = reconstruct_video(clip, fps=fps, device=device, landmarker=landmarker,
                                      face_model=fm)
         audio, offset = aligned_audio(clip, seq.num_frames, fps)
+        sync_info: dict[str, Any] = {}
+        if av_sync is not None:
+            audio, sync_info = _synced(seq, audio, av_sync, rep)
         sid = L.sequence_id(subject, sentence)
         L.write_wav(tmp / L.WAV_DIR / f"{sid}.wav", audio)
         split = ("test-b" if not seen else "train" if j < n_train
@@ -269,7 +285,7 @@ def _reconstruct_speaker(tmp: Path, files: list[Path], subject: str, seen: bool,
             "duration_s": round(seq.num_frames / fps, 6),
             "valid_frames": int(valid.sum()),
             "invalid_frames": [int(i) for i in np.flatnonzero(~valid)],
-            "audio_offset_s": round(offset, 6),
+            "audio_offset_s": round(offset, 6), **sync_info,
             "detection_rate": rep["detection_rate"],
             "reprojection_rmse_px_median": rep["reprojection_rmse_px"]["median"],
             "warnings": rep["warnings"],
@@ -277,6 +293,26 @@ def _reconstruct_speaker(tmp: Path, files: list[Path], subject: str, seen: bool,
         recon.append(_Clip(sid, seq.vertices, seq.template, info))
         report(progress, "clips", count[0] + j + 1, count[1])
     return recon
+
+
+def _synced(seq: Any, audio: np.ndarray, im: Any, rep: dict[str, Any]
+            ) -> tuple[np.ndarray, dict[str, Any]]:
+    """``audio`` (aligned to frame 0, 16 kHz) with the clip's audio–video offset removed, same
+    length; and the ``av_offset_s`` / ``av_sync_r`` record (None + a warning in ``rep`` where
+    the search cannot run)."""
+    from ..sync import estimate_av_offset
+
+    try:
+        off = estimate_av_offset(seq, audio, L.SAMPLE_RATE, im)
+    except InputError as e:
+        rep["warnings"].append(f"audio-video offset not searched: {e.problem}")
+        return audio, {"av_offset_s": None}
+    n = audio.size
+    y = off.align(audio, L.SAMPLE_RATE)[:n]
+    y = np.concatenate([y, np.zeros(n - y.size, np.float32)]) if y.size < n else y
+    return y.astype(np.float32), {"av_offset_s": round(off.offset_s, 6),
+                                  "av_sync_r": round(off.r, 4),
+                                  "av_sync_r_at_zero": round(off.r_zero, 4)}
 
 
 def _rebase(tmp: Path, recon: list[_Clip]) -> np.ndarray:

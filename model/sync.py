@@ -1,5 +1,6 @@
 """Audio–video offset of a talking video, with the model as the lip reader.
 
+    from stylespeaker.model.sync import estimate_av_offset
     seq, _ = reconstruct_video("talk.mp4", fps=30)
     samples, sr = extract_audio("talk.mp4", 16000)
     off = estimate_av_offset(seq, samples, sr, "ckpt/")   # off.offset_s > 0: audio late
@@ -26,7 +27,6 @@ import dataclasses
 import numpy as np
 import torch
 
-from stylespeaker.adapt.extract import load_model
 from stylespeaker.common.errors import InputError
 from stylespeaker.model.corpus.articulation import LIP_GAP_VERTICES
 from stylespeaker.model.inference import CheckpointLike, InferenceModel
@@ -94,14 +94,15 @@ def estimate_av_offset(video: MeshSequence, samples: np.ndarray, sample_rate: in
             used), on the checkpoint's face model.
         samples: the video's audio (N,), mono, from the container's time 0.
         sample_rate: Hz of ``samples`` (resampled to the model's if needed).
-        checkpoint: a full StyleSpeaker checkpoint (or a loaded InferenceModel).
+        checkpoint: a checkpoint (or a loaded InferenceModel); a reference-style model
+            animates with the mean of its style centres, a one-hot one with its mean speaker.
         max_offset_s: the largest offset searched, either way (seconds).
 
     Raises:
         InputError: a reconstruction on another face model, too few frames for the search,
             a still mouth or silent audio (nothing to correlate).
     """
-    im = load_model(checkpoint, device)
+    im = InferenceModel.load(checkpoint, device)
     where = str(video.meta.get("source", "video")) if isinstance(video.meta, dict) else "video"
     if video.num_vertices != im.num_vertices:
         raise InputError(where, f"{video.num_vertices} vertices, the checkpoint's face model "
@@ -116,8 +117,11 @@ def estimate_av_offset(video: MeshSequence, samples: np.ndarray, sample_rate: in
     x = np.asarray(samples, np.float32)
     if sample_rate != im.sample_rate:
         x = resample(x, sample_rate, im.sample_rate)
-    mean_style = im.checkpoint.centres.double().mean(0).numpy()
-    pred = lip_gap(im.generate_motion(x, mean_style))
+    centres = im.checkpoint.centres if im.checkpoint is not None else None
+    if im.config.style.source == "reference" and centres is not None:
+        pred = lip_gap(im.generate_motion(x, centres.double().mean(0).numpy()))
+    else:
+        pred = lip_gap(im.generate_motion(x, None, speaker_id=-1))
     truth, valid = lip_gap(video.vertices), np.asarray(video.valid_mask, bool)
     n = min(len(pred), T)
     curve = []
