@@ -322,7 +322,7 @@ def group_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
                     "closure_abs": ca / n if n else float("nan"),
                     "closure_rel": cr / n if n else float("nan"),
                     "open_closed_ratio": mean("open_closed_ratio", who)}
-    for key in ("gap_r", "loudness_r", "lip_error_mm"):
+    for key in ("gap_r", "gap_r_synced", "loudness_r", "lip_error_mm"):
         out[key] = mean(key)
     return out
 
@@ -437,15 +437,18 @@ def markdown(res: dict[str, Any]) -> str:
         "installed) and talk_1/talk_2 have no timings: gap r only.", "",
         "## Per voice group", "",
         "Closure pooled over the group's bilabials (count closed, rate); ratio, gap r, "
-        "loudness r and lip error are means over the group's clips.", "",
+        "loudness r and lip error are means over the group's clips. *gap r in sync*: the "
+        "real videos' gap r with the file's audio–video offset removed (`model.sync`, the "
+        "mean training style as lip reader; the MEAD samples' audio is 5 frames late).", "",
         "| group | clips | p/b/m | closed (a) | closed (b) | open vowels closed | ratio | "
-        "gap r | loudness r | lip error mm | front end: closed (a) / (b) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "gap r | gap r in sync | loudness r | lip error mm | front end: closed (a) / (b) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for g, gs in res["groups"].items():
         lines.append(f"| {g}: {GROUP_TEXT[g]} | {gs['clips']} | "
                      f"{_closure_cells(gs['model'])} | "
-                     f"{_f(gs['gap_r'], '.3f')} | {_f(gs['loudness_r'], '.3f')} | "
+                     f"{_f(gs['gap_r'], '.3f')} | {_f(gs.get('gap_r_synced'), '.3f')} | "
+                     f"{_f(gs['loudness_r'], '.3f')} | "
                      f"{_f(gs['lip_error_mm'])} | {_rec_cell(gs['reconstruction'])} |")
     cg = b["closure_abs_per_group"]
     gr = b["gap_r_over_video_clips"]
@@ -471,13 +474,16 @@ def markdown(res: dict[str, Any]) -> str:
         f"{'met' if b['heldout_lip_error_mm']['met'] else '**missed**'}.",
         "", "## Per clip", "",
         "| group | clip | s | phones | p/b/m | closed (a) | closed (b) | open vowels closed | "
-        "ratio | gap r | loudness r | lip error mm | front end closed (a) / (b) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "ratio | gap r | AV offset, gap r in sync | loudness r | lip error mm | front end "
+        "closed (a) / (b) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["clips"]:
         name = r["clip"] + (f" ({r['sentence']})" if "sentence" in r else "")
+        sync = (f"{r['av_offset_frames']:+d}, {_f(r['gap_r_synced'], '.3f')}"
+                if "gap_r_synced" in r else "–")
         lines.append(f"| {r['group']} | {name} | {r['seconds']:.2f} | {r['phones']} | "
-                     f"{_closure_cells(r.get('model'))} | {_f(r.get('gap_r'), '.3f')} | "
+                     f"{_closure_cells(r.get('model'))} | {_f(r.get('gap_r'), '.3f')} | {sync} | "
                      f"{_f(r.get('loudness_r'), '.3f')} | {_f(r.get('lip_error_mm'))} | "
                      f"{_rec_cell(r.get('reconstruction'))} |")
     return "\n".join(lines) + "\n\n"
