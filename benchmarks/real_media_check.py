@@ -121,26 +121,31 @@ def bilabial_offset(video: Path, seq: Any, max_frames: int = 12) -> int | None:
     return None if best is None else best[1]
 
 
-def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True) -> Case | None:
+def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
+               swap: bool = False) -> Case | None:
     """First half → style, second half → speech + truth; None for a too-short clip.
 
     ``sync``: the audio–video offset of the whole clip (:func:`estimate_av_offset`, the
     mean training style as the lip reader, so no style being compared has a say) is removed
-    from the second half's speech; False scores the file as it is."""
+    from the scored half's speech; False scores the file as it is. ``swap``: the other way
+    round (second half → style, first half scored), the benchmark's second look."""
     seq = _bench.reconstruct(video, 30.0)
     half = seq.num_frames // 2
     if half < MIN_REFERENCE_FRAMES:
         return None
     first, second = seq.slice(0, half), seq.slice(half, seq.num_frames)
+    ref, scored, t0 = (second, first, 0) if swap else (first, second, half)
     samples, sr = extract_audio(video, sr=16000)
     k = estimate_av_offset(seq, samples, sr, lm).frames if sync else 0
     # extract_audio starts at the container's time 0, as the reconstruction's frame 0 does;
     # frame t of the video is heard at (t + k) / fps
-    start = max(0, int(round((half + k) / seq.fps * sr)))
-    speech = Audio(samples=samples[start:start + int(round(second.duration * sr))],
-                   sample_rate=sr, source=str(video))
-    style = extract_style([first], lm, name=name)
-    return Case(name, group, style, first.vertices - first.template, speech, second, k,
+    start, n = int(round((t0 + k) / seq.fps * sr)), int(round(scored.duration * sr))
+    x = samples[max(0, start):start + n]
+    if start < 0:
+        x = np.concatenate([np.zeros(-start, x.dtype), x])
+    speech = Audio(samples=x, sample_rate=sr, source=str(video))
+    style = extract_style([ref], lm, name=name)
+    return Case(name, group, style, ref.vertices - ref.template, speech, scored, k,
                 bilabial_offset(video, seq))
 
 
@@ -373,6 +378,19 @@ def markdown(res: dict[str, Any]) -> str:
               f"({sp['real_dominant_primitives']}) — {met('spread')}",
               f"- (issue 6) mean inner-lip gap r ≥ 0.35: {s['own_gap_r']:.3f} — "
               f"{met('gap_r')}", ""]
+    sw = res["swapped"]
+    a, bo = sw["summary"], sw["both"]
+    lines += ["### A second look: the other half as the reference", "",
+              "The same 12 clips with the halves swapped (second half → style, first half's "
+              "speech scored against the first half; offsets removed), to see how much the "
+              "bars above depend on which half is the reference: own "
+              f"{a['own_lve_mm']:.2f} vs other {a['other_lve_mm']:.2f} mm "
+              f"({a['own_below_other']:.1%}), best quarter {a['best_quarter']}/{a['clips']}, "
+              f"own better {a['own_better']}/{a['clips']}; both halves in turn "
+              f"({bo['clips']} cases): {bo['own_below_other']:.1%} below other, best quarter "
+              f"{bo['best_quarter']}/{bo['clips']}. Per clip own / other, rank: " + "; ".join(
+                  f"{r['clip']} {r['own_lve_mm']:.2f} / {r['other_lve_mm']:.2f}, "
+                  f"{r['own_rank']}" for r in sw["rows"]) + ".", ""]
     un = res["unsynced"]
     us, ub = un["summary"], un["bars"]
     lines += ["### As the files are (no offset removed)", "",
@@ -481,6 +499,11 @@ def main() -> None:
     sp = style_space(cases, lm)
     quarter = max(1, len(cases) // 4)
     bars = bars_of(s, sp)
+    # the second look: the other half as the reference (the real clips only)
+    swapped = [c for c in (split_clip(clip, clip.name, group_of(clip.name), lm, swap=True)
+                           for clip in clips) if c is not None]
+    sw_rows, _ = score_all(swapped, [], lm, lips, baseline)
+    both = summary(rows + sw_rows)
     # the same with the files' audio as it is (no offset removed): given beside
     raw_cases, raw_seen, _ = prepare(clips, seen_ids, lm, sync=False)
     raw_rows, raw_seen_rows = score_all(raw_cases, raw_seen, lm, lips, baseline)
@@ -494,7 +517,9 @@ def main() -> None:
     res = {"date": _bench.timestamp(), "checkpoint": args.checkpoint,
            "machine": f"{_bench.machine_torch()}, 1 thread", "rows": rows + seen_rows,
            "groups": groups, "summary": s, "bars": bars, "style_space": sp,
-           "unsynced": unsynced,
+           "unsynced": unsynced, "swapped": {
+               "rows": [{k: r[k] for k in ("clip", "own_lve_mm", "other_lve_mm", "own_rank")}
+                        for r in sw_rows], "summary": summary(sw_rows), "both": both},
            "quarter_rank": quarter, "num_centres": int(len(lm.checkpoint.speakers)),
            "skipped": skipped, "timing_s": timing, "cli_clip": clips[-1].name,
            "recon_cache": bool(os.environ.get(_bench.RECON_CACHE_ENV)),
