@@ -7,17 +7,19 @@
     aligned = off.align(samples, sr)                       # audio that lines up with the video
 
 Why: real videos are often a few frames out of sync (the two MEAD samples of
-``../shared/data/real`` have their audio ≈ 170 ms behind the picture, the HDTF-style one ≈ 100
-ms; GRID is in sync). An offset of 5 frames makes every animation look wrong against the video's
-own mouth, whatever the style, so benchmarks that score against a reconstruction, and corpora
-built from such videos, need it found and removed.
+``../shared/data/real`` have their audio 167 ms behind the picture, the HDTF- and
+VoxCeleb-style ones ≈ 67 ms; GRID is in sync). An offset of 5 frames makes every animation
+look wrong against the video's own mouth, whatever the style, so benchmarks that score against
+a reconstruction, and corpora built from such videos (``corpus from-videos --av-sync``), need
+it found and removed.
 
 How (SyncNet's offset search with our audio→motion model in SyncNet's place): the model
 animates the audio with the mean training style (no reference needed); its inner-lip gap is
 cross-correlated (Pearson r) with the reconstruction's inner-lip gap at every lag within
 ±``max_offset_s``; the best lag is the offset. Interpolated (unobserved) frames of the
-reconstruction are left out. Frame 0 of the reconstruction and sample 0 of the audio must both be
-the container's time 0 (what ``reconstruct_video`` and ``extract_audio`` give).
+reconstruction are left out. Sample 0 of the audio must be the instant of the reconstruction's
+frame 0 (the benchmarks take both from the container's time 0; ``corpus from-videos`` first
+aligns the audio to the first video frame), so what is found is the offset in the recording.
 """
 
 from __future__ import annotations
@@ -124,6 +126,9 @@ def estimate_av_offset(video: MeshSequence, samples: np.ndarray, sample_rate: in
         pred = lip_gap(im.generate_motion(x, None, speaker_id=-1))
     truth, valid = lip_gap(video.vertices), np.asarray(video.valid_mask, bool)
     n = min(len(pred), T)
+    if n - K < MIN_FRAMES:
+        raise InputError(where, f"the audio covers {n} of the {T} frames, too few to search "
+                                f"±{max_offset_s:g} s (need {MIN_FRAMES + K})")
     curve = []
     for k in range(-K, K + 1):
         # video frame t ↔ audio-driven frame t + k
