@@ -96,6 +96,7 @@ class Case:
     truth: Any                 # MeshSequence of the second half
     offset_frames: int = 0     # the audio's offset removed (> 0: the file's audio is late)
     bilabial_offset: int | None = None   # the forced alignment's check of it (model-free)
+    offset_curve: tuple[float, ...] = ()  # r at each lag of the offset search (sync only)
 
 
 def bilabial_offset(video: Path, seq: Any, max_frames: int = 12) -> int | None:
@@ -136,7 +137,8 @@ def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
     first, second = seq.slice(0, half), seq.slice(half, seq.num_frames)
     ref, scored, t0 = (second, first, 0) if swap else (first, second, half)
     samples, sr = extract_audio(video, sr=16000)
-    k = estimate_av_offset(seq, samples, sr, lm).frames if sync else 0
+    off = estimate_av_offset(seq, samples, sr, lm) if sync else None
+    k = off.frames if off is not None else 0
     # extract_audio starts at the container's time 0, as the reconstruction's frame 0 does;
     # frame t of the video is heard at (t + k) / fps
     start, n = int(round((t0 + k) / seq.fps * sr)), int(round(scored.duration * sr))
@@ -146,7 +148,7 @@ def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
     speech = Audio(samples=x, sample_rate=sr, source=str(video))
     style = extract_style([ref], lm, name=name)
     return Case(name, group, style, ref.vertices - ref.template, speech, scored, k,
-                bilabial_offset(video, seq))
+                bilabial_offset(video, seq), off.curve if off is not None else ())
 
 
 def group_of(name: str) -> str:
@@ -330,7 +332,8 @@ def markdown(res: dict[str, Any]) -> str:
              "scored as the files are, every style is out of step with the truth there. A "
              "model-free check where `real/align` has the clip's phones: the shift at which "
              "the reconstructed mouth is most closed during the forced alignment's /p b m/ "
-             "(*/p b m/ check*). The uncorrected results follow the bars.",
+             "(*/p b m/ check*). The uncorrected results follow the bars. The search's "
+             "curves: [av_offsets.png](av_offsets.png).",
              "",
              "| clip | frames | AV offset | /p b m/ check | LVE own | LVE other | own rank | "
              "mean style | baseline amp. | baseline + rest | gap r own | loudness r |",
@@ -476,6 +479,31 @@ def bars_of(s: dict[str, Any], sp: dict[str, Any]) -> dict[str, bool]:
             "gap_r": s["own_gap_r"] >= 0.35}
 
 
+def plot_offsets(cases: list[Case], png: Path) -> None:
+    """The offset search's r-vs-lag curve of each real clip (its maximum marked)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=110)
+    for c in cases:
+        r = np.asarray(c.offset_curve)
+        lags = (np.arange(len(r)) - (len(r) - 1) // 2) / 30.0 * 1000
+        line, = ax.plot(lags, r, lw=1.4 if c.group == "MEAD" else 0.9,
+                        ls="-" if c.group != "web" else "--", label=c.name)
+        ax.plot(lags[np.nanargmax(r)], np.nanmax(r), "o", color=line.get_color(), ms=4)
+    ax.axvline(0, color="grey", lw=0.6)
+    ax.set_xlabel("audio offset (ms; > 0 = the file's audio is late)")
+    ax.set_ylabel("inner-lip gap r (model vs reconstruction)")
+    ax.set_title("Audio–video offset search on the real videos (model.sync)")
+    ax.legend(fontsize=6.5, ncol=2, loc="lower left")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = _bench.parser(__doc__, out=_bench.DOCS, checkpoint=True)
     ap.add_argument("--grid-s1", type=int, default=50,
@@ -493,6 +521,7 @@ def main() -> None:
     seen_ids = grid_s1_validation_ids()[: args.grid_s1]
     cases, seen, skipped = prepare(clips, seen_ids, lm, sync=True)
     t_prep = time.time() - t0
+    plot_offsets(cases, Path(args.out) / "av_offsets.png")
     rows, seen_rows = score_all(cases, seen, lm, lips, baseline)
     groups = group_summaries(rows, seen_rows)
     s = summary(rows)
