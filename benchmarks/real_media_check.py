@@ -139,9 +139,11 @@ def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
     samples, sr = extract_audio(video, sr=16000)
     off = estimate_av_offset(seq, samples, sr, lm) if sync else None
     k = off.frames if off is not None else 0
-    # extract_audio starts at the container's time 0, as the reconstruction's frame 0 does;
-    # frame t of the video is heard at (t + k) / fps
-    start, n = int(round((t0 + k) / seq.fps * sr)), int(round(scored.duration * sr))
+    # the audio from the container's start (frame 0 is the first video frame; only talk_1's
+    # video starts later, 33 ms, which the found k then includes); frame t is heard at
+    # t / fps + k / fps_model
+    shift = off.offset_s if off is not None else 0.0
+    start, n = int(round((t0 / seq.fps + shift) * sr)), int(round(scored.duration * sr))
     x = samples[max(0, start):start + n]
     if start < 0:
         x = np.concatenate([np.zeros(-start, x.dtype), x])

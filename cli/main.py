@@ -721,7 +721,8 @@ def av_offset_cmd(
     max_offset_ms: Annotated[float, typer.Option("--max-offset-ms", help="Largest offset "
                                                  "searched, either way.")] = 400.0,
     fix_audio: Annotated[Path | None, typer.Option("--fix-audio", help="Write the audio "
-                                                   "shifted into sync (.wav).")] = None,
+                                                   "shifted into sync with the video's first "
+                                                   "frame (.wav).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
     checkpoint: CheckpointOpt = None,
     device: Device = "auto",
@@ -750,15 +751,24 @@ def av_offset_cmd(
     if is_npz and audio is None:
         raise InputError(video, "a reconstruction has no audio: give --audio")
     im = load_model(checkpoint_or_default(checkpoint), resolve_device(device))
-    samples, sr = extract_audio(audio if audio is not None else video, sr=im.sample_rate)
+    sr = im.sample_rate
     if is_npz:
+        # the audio's sample 0 is taken as the reconstruction's frame 0
         seq = load_mesh_sequence(video)
+        samples, _ = extract_audio(audio, sr=sr)
     else:
+        from stylespeaker.model.corpus.from_videos import aligned_audio
         from stylespeaker.reconstruction.reconstruct import reconstruct_video
 
         with _progress(quiet, "reconstructing") as cb:
             seq, _ = reconstruct_video(video, fps=im.fps, device=im.device,
                                        progress=_stage_progress(cb))
+        if audio is None:
+            # frame 0 is the first video frame, which may start after the audio stream
+            # (talk_1.mp4: 33 ms): the audio from that instant, as long as the video
+            samples, _ = aligned_audio(video, seq.num_frames, seq.fps, sr=sr)
+        else:
+            samples, _ = extract_audio(audio, sr=sr)
     off = estimate_av_offset(seq, samples, sr, im, max_offset_s=max_offset_ms / 1000)
     if fix_audio is not None:
         with atomic_path(fix_audio, force) as tmp:

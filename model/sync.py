@@ -18,8 +18,11 @@ animates the audio with the mean training style (no reference needed); its inner
 cross-correlated (Pearson r) with the reconstruction's inner-lip gap at every lag within
 ±``max_offset_s``; the best lag is the offset. Interpolated (unobserved) frames of the
 reconstruction are left out. Sample 0 of the audio must be the instant of the reconstruction's
-frame 0 (the benchmarks take both from the container's time 0; ``corpus from-videos`` first
-aligns the audio to the first video frame), so what is found is the offset in the recording.
+frame 0. ``reconstruct_video``'s frame 0 is the first video frame, which may start after the
+audio stream (``talk_1.mp4``: 33 ms), so ``av-offset`` and ``corpus from-videos`` first align
+the audio to it (``from_videos.aligned_audio``) and what is found is the offset in the
+recording; the benchmarks take the audio from the container's start, so the offset they print
+includes the video's start (talk_1: −1 there, −2 frames in the recording).
 """
 
 from __future__ import annotations

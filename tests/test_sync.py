@@ -133,8 +133,8 @@ def test_cli(model, talk, tmp_path):
                                  str(tmp_path / "fixed.wav"), "--device", "cpu"])
     assert r.exit_code == 0 and "in sync (+0 frames at 30 fps)" in r.output
     r = CliRunner().invoke(app, ["av-offset", str(tmp_path / "talk.npz")])
-    assert r.exit_code == 1 and "talk.npz: a reconstruction has no audio" in r.output
-    assert "Traceback" not in r.output
+    assert r.exit_code == 1 and r.output.strip() == \
+        f"error: {tmp_path / 'talk.npz'}: a reconstruction has no audio: give --audio"
     r = CliRunner().invoke(app, ["corpus", "from-videos", str(tmp_path), str(tmp_path / "c"),
                                  "--checkpoint", str(default_checkpoint())])
     assert r.exit_code == 1 and "only used with --av-sync" in r.output

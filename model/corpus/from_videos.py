@@ -219,6 +219,10 @@ def corpus_from_videos(video_dir: str | os.PathLike[str], outdir: str | os.PathL
         from ..inference import InferenceModel
 
         av_sync = InferenceModel.load(av_sync, device)
+        if av_sync.num_vertices != fm.num_vertices:
+            raise InputError(getattr(av_sync.checkpoint, "path", "--checkpoint"),
+                             f"the --av-sync checkpoint has {av_sync.num_vertices} vertices, "
+                             f"the front end's face model {fm.num_vertices}")
     total = sum(len(v) for v in clips.values())
     done = 0
     splits: dict[str, list[str]] = {s: [] for s in L.SPLITS}
@@ -306,7 +310,7 @@ def _synced(seq: Any, audio: np.ndarray, im: Any, rep: dict[str, Any]
         off = estimate_av_offset(seq, audio, L.SAMPLE_RATE, im)
     except InputError as e:
         rep["warnings"].append(f"audio-video offset not searched: {e.problem}")
-        return audio, {"av_offset_s": None}
+        return audio, {"av_offset_s": None, "av_sync_r": None, "av_sync_r_at_zero": None}
     n = audio.size
     y = off.align(audio, L.SAMPLE_RATE)[:n]
     y = np.concatenate([y, np.zeros(n - y.size, np.float32)]) if y.size < n else y
