@@ -243,14 +243,12 @@ def video_row(ctx: Context, clip: Path) -> dict[str, Any]:
     row = score_against(ctx, pred, seq, speech, phones)
     row.update(clip=clip.name, phones=source)
     # the same gap r with the file's audio–video offset removed (model.sync; mean style)
-    from stylespeaker.model.sync import estimate_av_offset
+    from stylespeaker.model.sync import estimate_av_offset, lagged
 
     k = estimate_av_offset(seq, samples, sr, ctx.lm).frames
-    t = min(pred.num_frames, seq.num_frames)
-    o_pred = opening_mm(pred.vertices[:t], pred.template, ctx.scale)
-    o_gt = opening_mm(seq.vertices[:t], seq.template, ctx.scale)
-    lo, hi = max(0, -k), min(t, t - k)   # video frame i ↔ audio-driven frame i + k
-    row.update(av_offset_frames=k, gap_r_synced=pearson(o_pred[lo + k:hi + k], o_gt[lo:hi]))
+    o_gt, o_pred = lagged(opening_mm(seq.vertices, seq.template, ctx.scale),
+                          opening_mm(pred.vertices, pred.template, ctx.scale), k)
+    row.update(av_offset_frames=k, gap_r_synced=pearson(o_pred, o_gt))
     if clip.stem.startswith("grid_"):
         row["sentence"] = " ".join(decode_grid_name(clip.stem))
     return row

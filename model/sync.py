@@ -62,13 +62,27 @@ class AVOffset:
     r_zero: float
     curve: tuple[float, ...]
 
-    def align(self, samples: np.ndarray, sample_rate: int) -> np.ndarray:
+    def align(self, samples: np.ndarray, sample_rate: int,
+              length: int | None = None) -> np.ndarray:
         """``samples`` (N,) shifted so that they line up with the video: a late audio loses its
-        first ``offset_s`` seconds, an early one gets that much silence in front."""
+        first ``offset_s`` seconds, an early one gets that much silence in front; ``length``:
+        then cut or zero-padded at the end to that many samples (default: as shifted)."""
         n = int(round(abs(self.offset_s) * sample_rate))
-        if self.offset_s >= 0:
-            return samples[n:]
-        return np.concatenate([np.zeros(n, samples.dtype), samples])
+        y = samples[n:] if self.offset_s >= 0 else \
+            np.concatenate([np.zeros(n, samples.dtype), samples])
+        if length is None or y.size == length:
+            return y
+        return y[:length] if y.size > length else \
+            np.concatenate([y, np.zeros(length - y.size, y.dtype)])
+
+
+def lagged(video: np.ndarray, audio_driven: np.ndarray, frames: int
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """The overlapping parts of two per-frame signals paired at a lag: video frame t with
+    audio-driven frame t + ``frames`` (the :class:`AVOffset` convention)."""
+    n = min(len(video), len(audio_driven))
+    t = np.arange(max(0, -frames), min(n, n - frames))
+    return video[t], audio_driven[t + frames]
 
 
 def lip_gap(vertices: np.ndarray) -> np.ndarray:
@@ -134,10 +148,8 @@ def estimate_av_offset(video: MeshSequence, samples: np.ndarray, sample_rate: in
                                 f"±{max_offset_s:g} s (need {MIN_FRAMES + K})")
     curve = []
     for k in range(-K, K + 1):
-        # video frame t ↔ audio-driven frame t + k
-        t = np.arange(max(0, -k), min(n, n - k))
-        t = t[valid[t]]
-        curve.append(_r(truth[t], pred[t + k]) if len(t) >= MIN_FRAMES else float("nan"))
+        (a, b), (ok, _) = lagged(truth, pred, k), lagged(valid, pred, k)
+        curve.append(_r(a[ok], b[ok]) if ok.sum() >= MIN_FRAMES else float("nan"))
     c = np.asarray(curve)
     if not np.isfinite(c).any():
         raise InputError(where, "no lip motion or no speech to find the audio offset from")

@@ -311,9 +311,7 @@ def _synced(seq: Any, audio: np.ndarray, im: Any, rep: dict[str, Any]
     except InputError as e:
         rep["warnings"].append(f"audio-video offset not searched: {e.problem}")
         return audio, {"av_offset_s": None, "av_sync_r": None, "av_sync_r_at_zero": None}
-    n = audio.size
-    y = off.align(audio, L.SAMPLE_RATE)[:n]
-    y = np.concatenate([y, np.zeros(n - y.size, np.float32)]) if y.size < n else y
+    y = off.align(audio, L.SAMPLE_RATE, length=audio.size)
     return y.astype(np.float32), {"av_offset_s": round(off.offset_s, 6),
                                   "av_sync_r": round(off.r, 4),
                                   "av_sync_r_at_zero": round(off.r_zero, 4)}
