@@ -137,6 +137,35 @@ def style_loss(style: Tensor, target_style: Tensor, speaker_style: Tensor, centr
     return pred_term, centre_term
 
 
+def style_contrast_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Tensor,
+                        temperature: float) -> Tensor:
+    """Between-speaker contrast of S_r against all K centres (not in the paper).
+
+    L = CE(softmax_k(−‖S_r − μ_k‖² / (τ · D²)), own speaker), D² = the mean squared distance
+    between two centres. The centre term of L_s only pulls a reference towards its own
+    speaker; nothing pushes it away from the neighbours, and the styles of similar speakers
+    (the real pseudo-speakers of one person) may then sit close together. Dividing by D²
+    makes the term blind to the scale of the style space: it is lowered only by references
+    of one speaker lying closer together *relative to* the distances between speakers, not by
+    inflating every style.
+
+    Args:
+        speaker_style: S_r (B, d_s). centres: μ (K, d_s), constants (no gradient), K ≥ 2.
+        speaker_ids: (B,) long. temperature: τ > 0.
+    Returns:
+        the mean cross-entropy, a scalar (0 when K < 2).
+    """
+    mu = centres.detach().to(speaker_style)
+    K = mu.shape[0]
+    if K < 2:
+        return speaker_style.sum() * 0.0
+    d2 = torch.cdist(speaker_style, mu).square()                           # (B, K)
+    pair = torch.cdist(mu, mu).square()
+    scale = pair.sum() / (K * (K - 1))                       # mean over the K(K−1) pairs
+    logits = -d2 / (temperature * scale.clamp(min=1e-12))
+    return F.cross_entropy(logits, speaker_ids.to(logits.device).long())
+
+
 def local_contrastive_loss(audio_features: Tensor, motion_features: Tensor,
                            projection: Tensor, mask: Tensor | None = None, window: int | None = 5,
                            temperature: float = 0.1, lam: float = 0.5) -> tuple[Tensor, Tensor]:
@@ -222,6 +251,8 @@ class StyleSpeakerLoss:
         centre_momentum: β of the centre update μ_k ← (1 − β) μ_k + β · mean(S_r of k).
         detach_target_style: stop the gradient into S_g in ‖Ŝ_g − S_g‖² (default False:
             S_g is trained by this term, see ``docs/training.md``).
+        style_contrast: λ of the between-speaker style contrast (not in the paper; 0 = off,
+            :func:`style_contrast_loss`). style_contrast_temperature: its τ.
         lip_gap: λ of the lip-gap term (not in the paper; 0 = off): the squared error of the
             upper-minus-lower inner-lip vectors (:func:`lip_gap_loss`), which weighs a lip
             closure as much as the whole face's L_rec does (``docs/training.md``).
@@ -238,11 +269,16 @@ class StyleSpeakerLoss:
     centre_momentum: float = 0.1
     detach_target_style: bool = False
     lip_gap: float = 0.0
+    style_contrast: float = 0.0
+    style_contrast_temperature: float = 0.1
 
     def validate(self) -> None:
         """Raise ValueError on impossible values."""
-        if min(self.rec, self.style, self.trend, self.lcon, self.lip_gap) < 0:
+        if min(self.rec, self.style, self.trend, self.lcon, self.lip_gap,
+               self.style_contrast) < 0:
             raise ValueError("loss weights must be >= 0")
+        if self.style_contrast_temperature <= 0:
+            raise ValueError("loss.style_contrast_temperature must be > 0")
         if self.trend_orders < 1:
             raise ValueError("loss.trend_orders must be >= 1")
         if self.lcon_window is not None and self.lcon_window < 0:
@@ -289,7 +325,8 @@ class StyleSpeakerCriterion(nn.Module):
             target_motion: (B, T, V, 3) ground truth, data units.
             speaker_ids: (B,) long one-hot indices. motion_scale: ``mesh.motion_scale``.
         Returns:
-            (total, terms): terms has ``rec``, ``lip_gap`` (0 when off), ``style``
+            (total, terms): terms has ``rec``, ``lip_gap`` and ``style_contrast`` (0 when
+            off), ``style``
             (= ``style_pred`` + ``style_centre``), ``trend``, ``lcon`` (= ``lcon_contrast``
             + ``lcon_l1``), unweighted, detached except ``total``.
         """
@@ -310,9 +347,14 @@ class StyleSpeakerCriterion(nn.Module):
         if w.lip_gap > 0:
             gap = lip_gap_loss(pred, target_motion, self.lip_pairs, mask, motion_scale)
             total = total + w.lip_gap * gap
-        terms = {"rec": rec, "lip_gap": gap, "trend": tre, "style": s_pred + s_centre,
-                 "style_pred": s_pred, "style_centre": s_centre, "lcon": contrast + l1,
-                 "lcon_contrast": contrast, "lcon_l1": l1}
+        sc = torch.zeros((), dtype=rec.dtype, device=rec.device)
+        if w.style_contrast > 0:
+            sc = style_contrast_loss(out.speaker_style, self.centres, speaker_ids,
+                                     w.style_contrast_temperature)
+            total = total + w.style_contrast * sc
+        terms = {"rec": rec, "lip_gap": gap, "style_contrast": sc, "trend": tre,
+                 "style": s_pred + s_centre, "style_pred": s_pred, "style_centre": s_centre,
+                 "lcon": contrast + l1, "lcon_contrast": contrast, "lcon_l1": l1}
         return total, {k: v.detach() for k, v in terms.items()}
 
     @torch.no_grad()
@@ -342,4 +384,5 @@ class StyleSpeakerCriterion(nn.Module):
 
 
 __all__ = ["StyleSpeakerCriterion", "StyleSpeakerLoss", "initial_centres", "lip_gap_loss",
-           "local_contrastive_loss", "reconstruction_loss", "style_loss", "trend_loss"]
+           "local_contrastive_loss", "reconstruction_loss", "style_contrast_loss", "style_loss",
+           "trend_loss"]

@@ -611,7 +611,7 @@ def _lve_sum(pred: Tensor, target: Tensor, mask: Tensor, lip: Tensor | None) -> 
 
 
 _LOSS_KEYS = ("total", "rec", "trend", "style", "style_pred", "style_centre", "lcon",
-              "lcon_contrast", "lcon_l1", "lip_gap")
+              "lcon_contrast", "lcon_l1", "lip_gap", "style_contrast")
 """The loss terms summed over an epoch (``train_<key>`` means in the epoch record)."""
 
 

@@ -265,3 +265,65 @@ def test_lip_gap_loss_measures_the_opening_only() -> None:
     mask[:, :2] = True                                      # padding is ignored
     assert float(lip_gap_loss(opened, target, pairs, mask)) == 0.0
     assert abs(float(lip_gap_loss(opened, target, pairs, motion_scale=0.5)) - 4 * full) < 1e-6
+
+
+# ─────────────────────────────── between-speaker style contrast ───────────────────────────────
+
+
+def test_style_contrast_is_scale_free_and_rewards_separation() -> None:
+    g = torch.Generator().manual_seed(0)
+    centres = torch.randn(6, 4, generator=g, dtype=torch.float64)
+    ids = torch.tensor([0, 1, 2, 3, 4, 5, 0, 3])
+    noise = torch.randn(8, 4, generator=g, dtype=torch.float64)
+    tight = centres[ids] + 0.05 * noise
+    loose = centres[ids] + 0.8 * noise
+    lt = float(Lo.style_contrast_loss(tight, centres, ids, 0.1))
+    ll = float(Lo.style_contrast_loss(loose, centres, ids, 0.1))
+    assert 0.0 <= lt < 0.1 and ll > 10 * lt          # references at their centre: ~ no loss
+    # inflating the whole style space (styles and centres) changes nothing
+    assert float(Lo.style_contrast_loss(10 * loose, 10 * centres, ids, 0.1)) == pytest.approx(ll)
+    # matches the definition: CE over −d² / (τ · mean squared centre distance)
+    d2 = ((loose[:, None] - centres[None]) ** 2).sum(-1)
+    pair = ((centres[:, None] - centres[None]) ** 2).sum(-1)
+    scale = pair.sum() / (6 * 5)
+    want = torch.nn.functional.cross_entropy(-d2 / (0.1 * scale), ids)
+    assert ll == pytest.approx(float(want), rel=1e-9)
+    assert float(Lo.style_contrast_loss(loose[:1], centres[:1], ids[:1] * 0, 0.1)) == 0.0
+
+
+def test_style_contrast_pushes_away_from_the_nearest_other_centre() -> None:
+    centres = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 5.0]])
+    ids = torch.tensor([0])
+    x = torch.tensor([[0.4, 0.0]], requires_grad=True)   # between speaker 0 and its neighbour 1
+    c = centres.clone().requires_grad_(True)
+    Lo.style_contrast_loss(x, c, ids, 0.1).backward()
+    assert c.grad is None                                  # centres are constants (EMA only)
+    assert float(x.grad[0, 0]) > 0                         # descent moves x away from centre 1
+    assert abs(float(x.grad[0, 1])) < 1e-3 * float(x.grad[0, 0])   # the far centre: ~ no say
+
+
+def test_criterion_adds_the_style_contrast_only_when_weighted() -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig.from_dict({
+        "audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 1},
+        "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "dropout": 0.0},
+        "style": {"d_s": 3, "primitives": 2, "tcn_layers": 1, "tcn_width": 8, "tcn_kernel": 3},
+        "mesh": {"num_vertices": V, "fps": 30.0, "motion_scale": 0.01}})
+    model = StyleSpeaker(cfg)
+    target = motion(T=10).float()
+    out = model(0.1 * torch.randn(2, 5334), torch.zeros(V, 3), target, target_motion=target)
+    ids = torch.tensor([0, 4])
+    off = Lo.StyleSpeakerCriterion(Lo.StyleSpeakerLoss(), 16, 16, num_speakers=5, d_s=3)
+    on = Lo.StyleSpeakerCriterion(Lo.StyleSpeakerLoss(style_contrast=0.5), 16, 16,
+                                  num_speakers=5, d_s=3)
+    on.projection.data.copy_(off.projection.data)
+    t_off, terms_off = off(out, target, ids, 0.01)
+    t_on, terms_on = on(out, target, ids, 0.01)
+    assert float(terms_off["style_contrast"]) == 0.0
+    want = Lo.style_contrast_loss(out.speaker_style, on.centres, ids, 0.1)
+    assert float(terms_on["style_contrast"]) == pytest.approx(float(want), rel=1e-6)
+    assert float(t_on - t_off) == pytest.approx(0.5 * float(want), rel=1e-5)
+    with pytest.raises(ValueError):
+        Lo.StyleSpeakerLoss(style_contrast=-1.0).validate()
+    with pytest.raises(ValueError):
+        Lo.StyleSpeakerLoss(style_contrast_temperature=0.0).validate()
