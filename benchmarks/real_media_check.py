@@ -275,6 +275,27 @@ def style_space(cases: list[Case], lm: Any) -> dict[str, Any]:
     return out
 
 
+def consistency(names: list[str], first: np.ndarray, second: np.ndarray) -> dict[str, Any]:
+    """Is the style a property of the person? The two halves' S_r of the same clips.
+
+    Args:
+        names: the N clips. first, second: (N, d_s) S_r of each clip's first / second half.
+    Returns:
+        ``same_clip`` (mean ‖S₁ᵢ − S₂ᵢ‖), ``other_clip`` (mean ‖S₁ᵢ − S₂ⱼ‖, i ≠ j), their
+        ratio, ``reidentified`` (clips whose second-half style is nearer to their own first
+        half's than to any other clip's; chance ≈ N / N = 1 clip) and each clip's ``rank``
+        (1 = own first half nearest).
+    """
+    d = np.linalg.norm(second[:, None] - first[None], axis=-1)          # (N, N)
+    n = len(names)
+    off = ~np.eye(n, dtype=bool)
+    ranks = [int((d[i] < d[i, i]).sum()) + 1 for i in range(n)]
+    return {"same_clip": float(np.diag(d).mean()), "other_clip": float(d[off].mean()),
+            "ratio": float(np.diag(d).mean() / d[off].mean()),
+            "reidentified": int(sum(r == 1 for r in ranks)), "clips": n,
+            "ranks": dict(zip(names, ranks, strict=True))}
+
+
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     def mean(k: str) -> float:
         return float(np.nanmean([r[k] for r in rows]))
@@ -396,6 +417,15 @@ def markdown(res: dict[str, Any]) -> str:
               f"{bo['best_quarter']}/{bo['clips']}. Per clip own / other, rank: " + "; ".join(
                   f"{r['clip']} {r['own_lve_mm']:.2f} / {r['other_lve_mm']:.2f}, "
                   f"{r['own_rank']}" for r in sw["rows"]) + ".", ""]
+    co = sw.get("consistency")
+    if co:
+        lines += ["Is the style the person's? The two halves' styles of the same clip lie "
+                  f"{co['same_clip']:.2f} apart in style space, a half of another clip "
+                  f"{co['other_clip']:.2f} (ratio {co['ratio']:.2f}; 1 = no better than "
+                  "another person); the second half's style is nearest to its own first "
+                  f"half's for {co['reidentified']}/{co['clips']} clips (chance about 1). "
+                  "Rank of the own first half per clip: " + ", ".join(
+                      f"{k} {v}" for k, v in co["ranks"].items()) + ".", ""]
     un = res["unsynced"]
     us, ub = un["summary"], un["bars"]
     lines += ["### As the files are (no offset removed)", "",
@@ -535,6 +565,10 @@ def main() -> None:
                            for clip in clips) if c is not None]
     sw_rows, _ = score_all(swapped, [], lm, lips, baseline)
     both = summary(rows + sw_rows)
+    firsts = {c.name: c.style.speaker_style for c in cases}
+    paired = [c for c in swapped if c.name in firsts]
+    cons = consistency([c.name for c in paired], np.array([firsts[c.name] for c in paired]),
+                       np.array([c.style.speaker_style for c in paired]))
     # the same with the files' audio as it is (no offset removed): given beside
     raw_cases, raw_seen, _ = prepare(clips, seen_ids, lm, sync=False)
     raw_rows, raw_seen_rows = score_all(raw_cases, raw_seen, lm, lips, baseline)
@@ -550,7 +584,8 @@ def main() -> None:
            "groups": groups, "summary": s, "bars": bars, "style_space": sp,
            "unsynced": unsynced, "swapped": {
                "rows": [{k: r[k] for k in ("clip", "own_lve_mm", "other_lve_mm", "own_rank")}
-                        for r in sw_rows], "summary": summary(sw_rows), "both": both},
+                        for r in sw_rows], "summary": summary(sw_rows), "both": both,
+               "consistency": cons},
            "quarter_rank": quarter, "num_centres": int(len(lm.checkpoint.speakers)),
            "skipped": skipped, "timing_s": timing, "cli_clip": clips[-1].name,
            "recon_cache": bool(os.environ.get(_bench.RECON_CACHE_ENV)),

@@ -74,3 +74,15 @@ def test_summary_bars():
     assert s["own_below_other"] == pytest.approx(0.5)
     assert s["best_quarter"] == 2 and s["own_better"] == 4 and s["clips"] == 4
     assert rm.group_of("s1_bbaf2n") == "grid_s1 (seen)" and rm.group_of("talk_1.mp4") == "web"
+
+
+def test_consistency_counts_reidentified_clips():
+    first = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+    second = first + np.array([[0.5, 0.0], [0.0, 0.5], [3.5, -3.5]])   # c lands near b
+    c = rm.consistency(["a", "b", "c"], first, second)
+    assert c["ranks"] == {"a": 1, "b": 1, "c": 3}               # b and a are nearer
+    assert c["reidentified"] == 2 and c["clips"] == 3
+    assert c["same_clip"] == pytest.approx((0.5 + 0.5 + np.hypot(3.5, 3.5)) / 3)
+    assert 0 < c["ratio"] < 1
+    same = rm.consistency(["a", "b", "c"], first, first)
+    assert same["same_clip"] == 0.0 and same["reidentified"] == 3
