@@ -920,6 +920,9 @@ def corpus_pseudo_speakers_cmd(
     val_per_speaker: Annotated[int, typer.Option(
         "--val-per-speaker", min=0, help="Val sentences each draws.")] = 10,
     seed: Annotated[int, typer.Option("--seed", help="Styles' and subsets' seed.")] = 0,
+    keep_rest: Annotated[bool, typer.Option(
+        "--keep-rest", help="Scale the motion about the source's mean displacement (the "
+        "pseudo-speakers keep its held expression).")] = False,
     quiet: Quiet = False,
     force: Force = False,
 ) -> None:
@@ -931,7 +934,8 @@ def corpus_pseudo_speakers_cmd(
     with _progress(quiet, "building pseudo-speakers") as cb:
         out = corpus_pseudo_speakers(source, outdir, speakers=speakers,
                                      train_per_speaker=train_per_speaker,
-                                     val_per_speaker=val_per_speaker, seed=seed, force=force,
+                                     val_per_speaker=val_per_speaker, seed=seed,
+                                     keep_rest=keep_rest, force=force,
                                      progress=_stage_progress(cb))
     if not quiet:
         typer.echo(f"wrote {out}")

@@ -148,9 +148,26 @@ def gaussian_smooth(motion: np.ndarray, sigma: float) -> np.ndarray:
     return out
 
 
-def transform_motion(motion: np.ndarray, style: PseudoStyle, field: np.ndarray) -> np.ndarray:
-    """(T, V, 3) motion → the pseudo-speaker's: S ⊙ (G_σ * motion)."""
-    return gaussian_smooth(np.asarray(motion, np.float64), style.smoothing) * field[None]
+def transform_motion(motion: np.ndarray, style: PseudoStyle, field: np.ndarray,
+                     about: np.ndarray | None = None) -> np.ndarray:
+    """(T, V, 3) motion → the pseudo-speaker's: S ⊙ (G_σ * motion), or with ``about`` (V, 3)
+    ``about + S ⊙ (G_σ * (motion − about))``: the manner then changes how the face moves
+    around that rest, not the rest itself."""
+    m = np.asarray(motion, np.float64)
+    if about is None:
+        return gaussian_smooth(m, style.smoothing) * field[None]
+    return about[None] + gaussian_smooth(m - about[None], style.smoothing) * field[None]
+
+
+def source_rest(src: Path, meta: dict[str, Any], template: np.ndarray) -> np.ndarray:
+    """(V, 3) the source speaker's mean displacement from its template over its train
+    sentences (every frame counts once): the rest that ``keep_rest`` leaves unscaled."""
+    total, n = np.zeros_like(template), 0
+    for uid in sorted(meta["splits"].get("train", [])):
+        d = L.read_vertices(src / L.VERTICES_DIR / f"{uid}.npy", len(template)) - template
+        total += d.sum(0)
+        n += d.shape[0]
+    return total / max(n, 1)
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -163,8 +180,8 @@ def _link(src: Path, dst: Path) -> None:
 def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.PathLike[str], *,
                            speakers: int = 24, train_per_speaker: int = 90,
                            val_per_speaker: int = 10, seed: int = 0,
-                           ranges: PseudoRanges = PseudoRanges(), force: bool = False,
-                           progress: Progress | None = None) -> Path:
+                           ranges: PseudoRanges = PseudoRanges(), keep_rest: bool = False,
+                           force: bool = False, progress: Progress | None = None) -> Path:
     """Write a corpus of ``speakers`` pseudo-speakers made from a one-speaker real corpus.
 
     Args:
@@ -175,6 +192,11 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
         train_per_speaker, val_per_speaker: sentences each draws from the source's train and
             val splits (without replacement; capped at what the split has).
         seed: the styles' and subsets' generator seed (same seed → same corpus).
+        keep_rest: scale the motion about the source's mean displacement
+            (:func:`source_rest`) instead of about its template, so that the pseudo-speakers
+            share the source's held expression and differ only in how they move. Without it
+            a manner scales the held expression too, a cue that tells the pseudo-speakers
+            apart but that real people hardly differ in (docs/corpus.md).
 
     Returns:
         ``outdir``; its ``metadata.json`` lists each pseudo-speaker's :class:`PseudoStyle`.
@@ -201,6 +223,7 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
                                            "regions are needed)")
     template = L.read_templates(src / L.TEMPLATES)[subject].astype(np.float64)
     lower, upper = region_masks(fm)
+    about = source_rest(src, meta, template) if keep_rest else None
     rng = np.random.default_rng(seed)
     styles = draw_styles(speakers, rng, ranges)
     pools = {s: sorted(meta["splits"].get(s, [])) for s in ("train", "val")}
@@ -220,7 +243,7 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
                 n = min(want[split], len(pool))
                 for uid in sorted(rng.choice(pool, size=n, replace=False).tolist()):
                     sid, info = _write_utterance(src, tmp, meta, uid, name, split, template,
-                                                 style, field, has_phones)
+                                                 style, field, has_phones, about)
                     utterances[sid] = info
                     splits[split].append(sid)
             if progress is not None:
@@ -229,20 +252,21 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
         L.write_faces(tmp, fm.faces, fm.arrays.template)
         L.write_json(tmp / L.METADATA, _metadata(
             src, meta, seed, ranges, has_phones, dict(zip(names, styles, strict=True)), subject,
-            splits, utterances))
+            splits, utterances, keep_rest))
     return out
 
 
 def _write_utterance(src: Path, tmp: Path, meta: dict[str, Any], uid: str, name: str,
                      split: str, template: np.ndarray, style: PseudoStyle, field: np.ndarray,
-                     has_phones: bool) -> tuple[str, dict[str, Any]]:
+                     has_phones: bool, about: np.ndarray | None = None
+                     ) -> tuple[str, dict[str, Any]]:
     """Write source utterance ``uid`` as pseudo-speaker ``name``'s: transformed vertices,
     linked audio and phones. Returns (sequence id, its ``utterances`` entry)."""
     sentence = str(meta["utterances"][uid].get("sentence", uid))
     sid = L.sequence_id(name, sentence)
     v = L.read_vertices(src / L.VERTICES_DIR / f"{uid}.npy", len(template))
     L.write_vertices(tmp / L.VERTICES_DIR / f"{sid}.npy",
-                     template + transform_motion(v - template, style, field))
+                     template + transform_motion(v - template, style, field, about))
     _link(src / L.WAV_DIR / f"{uid}.wav", tmp / L.WAV_DIR / f"{sid}.wav")
     if has_phones and (src / L.PHONEMES_DIR / f"{uid}.json").is_file():
         _link(src / L.PHONEMES_DIR / f"{uid}.json", tmp / L.PHONEMES_DIR / f"{sid}.json")
@@ -253,7 +277,8 @@ def _write_utterance(src: Path, tmp: Path, meta: dict[str, Any], uid: str, name:
 
 def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
               has_phones: bool, styles: dict[str, PseudoStyle], subject: str,
-              splits: dict[str, list[str]], utterances: dict[str, Any]) -> dict[str, Any]:
+              splits: dict[str, list[str]], utterances: dict[str, Any],
+              keep_rest: bool = False) -> dict[str, Any]:
     """``metadata.json`` of a pseudo-speaker corpus (docs/corpus.md)."""
     from ...reconstruction.reconstruct import tool_version
 
@@ -269,8 +294,11 @@ def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
         "fps": float(meta["fps"]), "units": meta["units"],
         "sample_rate": meta["sample_rate"], "face_model": meta.get("face_model", {}),
         "files": files, "subjects": {"train": list(styles), "unseen": []},
-        "transform": "motion' = S ⊙ (G_σ * motion); S from lower/upper amplitude, "
-                     "lower-face width and left/right asymmetry on smooth region masks",
+        "transform": ("motion' = r + S ⊙ (G_σ * (motion − r)), r = the source's mean "
+                      "displacement" if keep_rest else "motion' = S ⊙ (G_σ * motion)")
+                     + "; S from lower/upper amplitude, lower-face width and left/right "
+                       "asymmetry on smooth region masks",
+        "keep_rest": keep_rest,
         "ranges": asdict(ranges),
         "speakers": {n: {"seen": True, "source_subject": subject, "style": asdict(s)}
                      for n, s in styles.items()},
@@ -279,4 +307,5 @@ def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
 
 
 __all__ = ["PseudoRanges", "PseudoStyle", "corpus_pseudo_speakers", "draw_styles",
-           "gaussian_smooth", "region_masks", "scale_field", "smooth_mask", "transform_motion"]
+           "gaussian_smooth", "region_masks", "scale_field", "smooth_mask", "source_rest",
+           "transform_motion"]
