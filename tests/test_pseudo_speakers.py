@@ -180,3 +180,45 @@ def test_cli(tmp_path, fm):
                                  "-q"])
     assert r.exit_code != 0 and "exists" in r.output and "Traceback" not in r.output
     assert os.path.isdir(tmp_path / "out")
+    r = CliRunner().invoke(app, ["corpus", "pseudo-speakers", str(src), str(tmp_path / "kr"),
+                                 "--speakers", "2", "--train-per-speaker", "2", "--keep-rest",
+                                 "-q"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "kr" / L.METADATA).read_text())["keep_rest"] is True
+
+
+def test_keep_rest_scales_about_the_source_mean(tmp_path, fm, masks):
+    src = _source(tmp_path / "src", fm)
+    tpl = L.read_templates(src / L.TEMPLATES)["spk"].astype(np.float64)
+    smeta = json.loads((src / L.METADATA).read_text())
+    rest = P.source_rest(src, smeta, tpl)
+    frames = [L.read_vertices(src / L.VERTICES_DIR / f"{u}.npy") - tpl
+              for u in smeta["splits"]["train"]]
+    np.testing.assert_allclose(rest, np.concatenate(frames).mean(0), atol=1e-6)
+    assert np.abs(rest).max() > 1e-3                       # the clips hold an expression
+    out = P.corpus_pseudo_speakers(src, tmp_path / "kr", speakers=3, train_per_speaker=4,
+                                   val_per_speaker=0, seed=7, keep_rest=True)
+    meta = json.loads((out / L.METADATA).read_text())
+    assert meta["keep_rest"] is True and meta["transform"].startswith("motion' = r + S")
+    means = {}
+    for sid, u in meta["utterances"].items():
+        st = P.PseudoStyle(**meta["speakers"][u["subject"]]["style"])
+        m0 = L.read_vertices(src / L.VERTICES_DIR / f"{u['source_utterance']}.npy") - tpl
+        v = L.read_vertices(out / L.VERTICES_DIR / f"{sid}.npy") - tpl
+        want = rest + P.transform_motion(m0 - rest, st, P.scale_field(st, tpl, *masks))
+        np.testing.assert_allclose(v, want, atol=1e-6)
+        means.setdefault(u["subject"], []).append(v)
+    # over all its train sentences a pseudo-speaker rests where the source does (smoothing
+    # only moves motion within a clip); without keep_rest its manner scales that rest too
+    plain = P.corpus_pseudo_speakers(src, tmp_path / "plain", speakers=3, train_per_speaker=4,
+                                     val_per_speaker=0, seed=7)
+    pm = json.loads((plain / L.METADATA).read_text())
+    assert pm["keep_rest"] is False
+    pmeans = {}
+    for sid, u in pm["utterances"].items():
+        pmeans.setdefault(u["subject"], []).append(
+            L.read_vertices(plain / L.VERTICES_DIR / f"{sid}.npy") - tpl)
+    for subj, vs in means.items():
+        kept = np.abs(np.concatenate(vs).mean(0) - rest).max()
+        scaled = np.abs(np.concatenate(pmeans[subj]).mean(0) - rest).max()
+        assert kept < 0.2 * scaled, subj
