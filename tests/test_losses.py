@@ -218,14 +218,18 @@ def test_lcon_mask_ignores_padding_and_gradients() -> None:
 # ─────────────────────────────── the combined criterion ───────────────────────────────
 
 
-def test_criterion_on_network_output() -> None:
-    torch.manual_seed(0)
-    cfg = ModelConfig.from_dict({
+def _tiny_model() -> StyleSpeaker:
+    """A StyleSpeaker small enough for a unit test (mel audio, d_s 3, V vertices)."""
+    return StyleSpeaker(ModelConfig.from_dict({
         "audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 1},
         "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "dropout": 0.0},
         "style": {"d_s": 3, "primitives": 2, "tcn_layers": 1, "tcn_width": 8, "tcn_kernel": 3},
-        "mesh": {"num_vertices": V, "fps": 30.0, "motion_scale": 0.01}})
-    model = StyleSpeaker(cfg)
+        "mesh": {"num_vertices": V, "fps": 30.0, "motion_scale": 0.01}}))
+
+
+def test_criterion_on_network_output() -> None:
+    torch.manual_seed(0)
+    model = _tiny_model()
     crit = Lo.StyleSpeakerCriterion(Lo.StyleSpeakerLoss(), 16, 16, num_speakers=5, d_s=3)
     assert crit.centres.shape == (5, 3)                   # d_s < K: projected one-hot codes
     target = motion(T=10).float()
@@ -304,12 +308,7 @@ def test_style_contrast_pushes_away_from_the_nearest_other_centre() -> None:
 
 def test_criterion_adds_the_style_contrast_only_when_weighted() -> None:
     torch.manual_seed(0)
-    cfg = ModelConfig.from_dict({
-        "audio": {"kind": "mel", "n_mels": 16, "width": 16, "layers": 1},
-        "decoder": {"d_model": 16, "heads": 2, "layers": 1, "ffn": 32, "dropout": 0.0},
-        "style": {"d_s": 3, "primitives": 2, "tcn_layers": 1, "tcn_width": 8, "tcn_kernel": 3},
-        "mesh": {"num_vertices": V, "fps": 30.0, "motion_scale": 0.01}})
-    model = StyleSpeaker(cfg)
+    model = _tiny_model()
     target = motion(T=10).float()
     out = model(0.1 * torch.randn(2, 5334), torch.zeros(V, 3), target, target_motion=target)
     ids = torch.tensor([0, 4])
