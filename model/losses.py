@@ -166,6 +166,43 @@ def style_contrast_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Ten
     return F.cross_entropy(logits, speaker_ids.to(logits.device).long())
 
 
+def style_align_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Tensor,
+                     groups: Tensor) -> Tensor:
+    """Alignment of the speaker groups' mean styles (not in the paper).
+
+    With two kinds of training data (synthetic speakers and real-looking ones made from
+    reconstructed video), the style space can spend its main direction on *which kind* a
+    reference is; a real person's reference then sits on one side, and the spread of real
+    people can never match that of all training speakers. This term is
+    A = Σ_g ‖μ̄_g − μ̄‖² / D² — μ̄_g the mean centre of group g, μ̄ the mean of the group means,
+    D² the mean squared distance between two centres — and its gradient reaches the batch's
+    S_r as the gradient of A would reach the centres if they were the batch's styles: each
+    item of group g is moved along −(μ̄_g − μ̄) / (D² · n_g), n_g its group's count in the
+    batch. (The centres are EMAs of S_r, so this moves the group means together over steps.)
+
+    Args:
+        speaker_style: S_r (B, d_s). centres: μ (K, d_s), constants. speaker_ids: (B,) long.
+        groups: (K,) long, each training speaker's group (TrainConfig.data_groups).
+    Returns:
+        a scalar whose value is A and whose gradient is the surrogate above (0 with one group).
+    """
+    mu = centres.detach().to(speaker_style)
+    g = groups.to(mu.device).long()
+    present = torch.unique(g)
+    if present.numel() < 2:
+        return speaker_style.sum() * 0.0
+    means = torch.stack([mu[g == k].mean(0) for k in present])            # (G, d_s)
+    dev = means - means.mean(0)                                           # μ̄_g − μ̄
+    K = mu.shape[0]
+    scale = (torch.cdist(mu, mu).square().sum() / (K * (K - 1))).clamp(min=1e-12)
+    value = dev.square().sum() / scale
+    row = torch.searchsorted(present, g[speaker_ids.to(g.device).long()])   # (B,) group row
+    counts = torch.bincount(row, minlength=present.numel()).to(mu)
+    pull = dev[row] / counts[row, None]                                   # (B, d_s)
+    surrogate = 2.0 * (speaker_style * pull).sum() / scale
+    return value + surrogate - surrogate.detach()
+
+
 def local_contrastive_loss(audio_features: Tensor, motion_features: Tensor,
                            projection: Tensor, mask: Tensor | None = None, window: int | None = 5,
                            temperature: float = 0.1, lam: float = 0.5) -> tuple[Tensor, Tensor]:
@@ -253,6 +290,8 @@ class StyleSpeakerLoss:
             S_g is trained by this term, see ``docs/training.md``).
         style_contrast: λ of the between-speaker style contrast (not in the paper; 0 = off,
             :func:`style_contrast_loss`). style_contrast_temperature: its τ.
+        style_align: λ of the alignment of the speaker groups' mean styles (not in the
+            paper; 0 = off, :func:`style_align_loss`; needs ``TrainConfig.data_groups``).
         lip_gap: λ of the lip-gap term (not in the paper; 0 = off): the squared error of the
             upper-minus-lower inner-lip vectors (:func:`lip_gap_loss`), which weighs a lip
             closure as much as the whole face's L_rec does (``docs/training.md``).
@@ -271,11 +310,12 @@ class StyleSpeakerLoss:
     lip_gap: float = 0.0
     style_contrast: float = 0.0
     style_contrast_temperature: float = 0.1
+    style_align: float = 0.0
 
     def validate(self) -> None:
         """Raise ValueError on impossible values."""
         if min(self.rec, self.style, self.trend, self.lcon, self.lip_gap,
-               self.style_contrast) < 0:
+               self.style_contrast, self.style_align) < 0:
             raise ValueError("loss weights must be >= 0")
         if self.style_contrast_temperature <= 0:
             raise ValueError("loss.style_contrast_temperature must be > 0")
@@ -314,6 +354,8 @@ class StyleSpeakerCriterion(nn.Module):
         bound = 1.0 / d_m ** 0.5
         self.projection = nn.Parameter(torch.empty(d_a, d_m).uniform_(-bound, bound))
         self.register_buffer("centres", initial_centres(num_speakers, d_s, seed))
+        # each speaker's group for style_align (a plain attribute: fixed by the data)
+        self.speaker_groups: Tensor | None = None
 
     def forward(self, out: StyleSpeakerOutput, target_motion: Tensor, speaker_ids: Tensor,
                 motion_scale: float) -> tuple[Tensor, dict[str, Tensor]]:
@@ -352,7 +394,15 @@ class StyleSpeakerCriterion(nn.Module):
             sc = style_contrast_loss(out.speaker_style, self.centres, speaker_ids,
                                      w.style_contrast_temperature)
             total = total + w.style_contrast * sc
-        terms = {"rec": rec, "lip_gap": gap, "style_contrast": sc, "trend": tre,
+        al = torch.zeros((), dtype=rec.dtype, device=rec.device)
+        if w.style_align > 0:
+            if self.speaker_groups is None:
+                raise ValueError("loss.style_align needs the speakers' groups (data_groups)")
+            al = style_align_loss(out.speaker_style, self.centres, speaker_ids,
+                                  self.speaker_groups)
+            total = total + w.style_align * al
+        terms = {"rec": rec, "lip_gap": gap, "style_contrast": sc, "style_align": al,
+                 "trend": tre,
                  "style": s_pred + s_centre, "style_pred": s_pred, "style_centre": s_centre,
                  "lcon": contrast + l1, "lcon_contrast": contrast, "lcon_l1": l1}
         return total, {k: v.detach() for k, v in terms.items()}
@@ -384,5 +434,6 @@ class StyleSpeakerCriterion(nn.Module):
 
 
 __all__ = ["StyleSpeakerCriterion", "StyleSpeakerLoss", "initial_centres", "lip_gap_loss",
-           "local_contrastive_loss", "reconstruction_loss", "style_contrast_loss", "style_loss",
+           "local_contrastive_loss", "reconstruction_loss", "style_align_loss",
+           "style_contrast_loss", "style_loss",
            "trend_loss"]

@@ -110,6 +110,9 @@ class TrainConfig:
         data_weights: with several data folders, one weight per folder: each epoch draws
             round(w · n) training items of a folder with n (every item ⌊w⌋ times, plus a
             random subset of the rest, new each epoch); None = every item once.
+        data_groups: with several data folders, one group number per folder (e.g. ``[0, 1,
+            1]``: synthetic, then two corpora made from video): the groups whose mean styles
+            ``loss.style_align`` pulls together; each speaker takes its folder's group.
         feature_cache: folder for the per-utterance frozen audio features of encoders with a
             frozen stage (Whisper; :mod:`~stylespeaker.model.feature_cache`); None =
             ``<out_dir>/features``. Unused by the mel encoder.
@@ -136,6 +139,7 @@ class TrainConfig:
     reference_views: str | None = None
     reference_view_prob: float = 0.5
     data_weights: list[float] | None = None
+    data_groups: list[int] | None = None
     feature_cache: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -184,6 +188,11 @@ class TrainConfig:
                 math.isfinite(w) and w >= 0 for w in self.data_weights)
                 and sum(self.data_weights) > 0),
              "data_weights must be finite, >= 0 and not all 0"),
+            (self.data_groups is None or (len(self.data_groups) >= 1 and all(
+                isinstance(g, int) and g >= 0 for g in self.data_groups)),
+             "data_groups must be integers >= 0"),
+            (self.loss.style_align == 0 or self.data_groups is not None,
+             "loss.style_align needs data_groups (one group per data folder)"),
         ]
         for ok, problem in checks:
             if not ok:
@@ -502,6 +511,24 @@ def _draw_counts(weights: list[float] | None, data: _RunData,
     return counts
 
 
+def _speaker_groups(groups: list[int], data: _RunData, data_dirs: Sequence[Path]) -> Tensor:
+    """(K,) long: each training speaker's group, that of the data folder of its sentences
+    (``TrainConfig.data_groups``)."""
+    if len(groups) != len(data_dirs):
+        raise InputError(data_dirs[0], f"data_groups has {len(groups)} groups for "
+                                       f"{len(data_dirs)} data folders")
+    of: dict[str, set[int]] = {}
+    for s, k in zip(data.train, data.sources, strict=True):
+        of.setdefault(s.subject, set()).add(groups[k])
+    out = []
+    for spk in data.speakers:
+        g = of.get(spk, set())
+        if len(g) != 1:
+            raise InputError(data_dirs[0], f"speaker {spk!r} is in {len(g)} data groups")
+        out.append(g.pop())
+    return torch.tensor(out, dtype=torch.long)
+
+
 def _weighted_pool(sources: Sequence[int], counts: Sequence[int],
                    rng: np.random.Generator) -> list[int]:
     """One epoch's items: per folder k with n_k items, every item ⌊c_k / n_k⌋ times plus a
@@ -611,7 +638,7 @@ def _lve_sum(pred: Tensor, target: Tensor, mask: Tensor, lip: Tensor | None) -> 
 
 
 _LOSS_KEYS = ("total", "rec", "trend", "style", "style_pred", "style_centre", "lcon",
-              "lcon_contrast", "lcon_l1", "lip_gap", "style_contrast")
+              "lcon_contrast", "lcon_l1", "lip_gap", "style_contrast", "style_align")
 """The loss terms summed over an epoch (``train_<key>`` means in the epoch record)."""
 
 
@@ -797,6 +824,9 @@ class Trainer:
             cfg.loss, self.model.audio_encoder.output_dim, self.mcfg.decoder.d_model,
             len(self.data.speakers), self.mcfg.style.d_s, seed=cfg.seed,
             lip_pairs=_lip_pairs(self.data.index) if cfg.loss.lip_gap > 0 else None)
+        if cfg.data_groups is not None:
+            self.criterion.speaker_groups = _speaker_groups(cfg.data_groups, self.data,
+                                                            data_dirs)
         self.module = _TrainModule(self.model, self.criterion).to(dev)
         self.opt = torch.optim.Adam(self.module.parameters(), lr=cfg.lr)
         self.net: nn.Module = self.module          # the DDP wrapper once fit() starts

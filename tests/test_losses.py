@@ -320,9 +320,55 @@ def test_criterion_adds_the_style_contrast_only_when_weighted() -> None:
     t_on, terms_on = on(out, target, ids, 0.01)
     assert float(terms_off["style_contrast"]) == 0.0
     want = Lo.style_contrast_loss(out.speaker_style, on.centres, ids, 0.1)
-    assert float(terms_on["style_contrast"]) == pytest.approx(float(want), rel=1e-6)
-    assert float(t_on - t_off) == pytest.approx(0.5 * float(want), rel=1e-5)
+    assert float(terms_on["style_contrast"]) == pytest.approx(float(want.detach()), rel=1e-6)
+    assert float((t_on - t_off).detach()) == pytest.approx(0.5 * float(want.detach()), rel=1e-5)
     with pytest.raises(ValueError):
         Lo.StyleSpeakerLoss(style_contrast=-1.0).validate()
     with pytest.raises(ValueError):
         Lo.StyleSpeakerLoss(style_contrast_temperature=0.0).validate()
+
+
+# ─────────────────────────────── group alignment of the styles ───────────────────────────────
+
+
+def test_style_align_value_and_gradient_match_the_centres_objective() -> None:
+    g = torch.Generator().manual_seed(1)
+    mu = torch.randn(7, 3, generator=g, dtype=torch.float64)
+    mu[4:] += 2.0                                              # group 1 sits apart
+    groups = torch.tensor([0, 0, 0, 0, 1, 1, 1])
+    ids = torch.arange(7)                                      # one item per speaker
+    s = mu.clone().requires_grad_(True)
+    a = Lo.style_align_loss(s, mu, ids, groups)
+    a.backward()
+    D2 = torch.cdist(mu, mu).square().sum() / 42
+    m = torch.stack([mu[:4].mean(0), mu[4:].mean(0)])
+    assert float(a.detach()) == pytest.approx(float((m - m.mean(0)).square().sum() / D2), rel=1e-9)
+    # the same as differentiating A through the centres (D² held fixed)
+    c = mu.clone().requires_grad_(True)
+    mc = torch.stack([c[:4].mean(0), c[4:].mean(0)])
+    ((mc - mc.mean(0)).square().sum() / D2).backward()
+    torch.testing.assert_close(s.grad, c.grad)
+    # a descent step moves the groups' means together
+    after = mu - 0.5 * s.grad
+    ma = torch.stack([after[:4].mean(0), after[4:].mean(0)])
+    assert float((ma[0] - ma[1]).norm()) < float((m[0] - m[1]).norm())
+    # one group: nothing to align
+    one = Lo.style_align_loss(s, mu, ids, torch.zeros(7, dtype=torch.long))
+    assert float(one) == 0.0
+
+
+def test_criterion_style_align_needs_groups() -> None:
+    torch.manual_seed(0)
+    model = _tiny_model()
+    target = motion(T=10).float()
+    out = model(0.1 * torch.randn(2, 5334), torch.zeros(V, 3), target, target_motion=target)
+    crit = Lo.StyleSpeakerCriterion(Lo.StyleSpeakerLoss(style_align=0.1), 16, 16,
+                                    num_speakers=4, d_s=3)
+    with pytest.raises(ValueError, match="groups"):
+        crit(out, target, torch.tensor([0, 3]), 0.01)
+    crit.speaker_groups = torch.tensor([0, 0, 1, 1])
+    total, terms = crit(out, target, torch.tensor([0, 3]), 0.01)
+    want = Lo.style_align_loss(out.speaker_style, crit.centres, torch.tensor([0, 3]),
+                               crit.speaker_groups)
+    assert float(terms["style_align"]) == pytest.approx(float(want.detach()), rel=1e-6)
+    assert float(want.detach()) > 0         # one-hot initial centres: group means differ

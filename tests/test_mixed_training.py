@@ -111,6 +111,30 @@ def test_two_corpora_train_with_weights(small_corpus: Path, second_corpus: Path,
         TrainConfig.from_dict({"data_weights": [1.0, "x"]})
 
 
+def test_data_groups_give_each_speaker_its_folders_group(small_corpus: Path,
+                                                        second_corpus: Path,
+                                                        tmp_path: Path) -> None:
+    from stylespeaker.model.train import _RunData, _speaker_groups
+
+    data = _RunData.open([small_corpus, second_corpus], "auto", None)
+    groups = _speaker_groups([3, 5], data, [small_corpus, second_corpus])
+    want = [5 if s.startswith("x") else 3 for s in data.speakers]
+    assert groups.tolist() == want and 3 in want and 5 in want
+    cfg = TrainConfig.from_dict({**TINY_TRAIN, "data_groups": [0, 1],
+                                 "loss": {"style_align": 0.5}})
+    train([small_corpus, second_corpus], tmp_path / "run", cfg, device="cpu")
+    ep = [json.loads(x) for x in (tmp_path / "run" / "train_log.jsonl").read_text().split("\n")
+          if '"event": "epoch"' in x]
+    assert ep and ep[-1]["train_style_align"] > 0
+    with pytest.raises(InputError, match="1 groups for 2 data folders"):
+        train([small_corpus, second_corpus], tmp_path / "bad", TrainConfig.from_dict(
+            {**TINY_TRAIN, "data_groups": [0], "loss": {"style_align": 0.5}}), device="cpu")
+    with pytest.raises(ConfigError, match="style_align needs data_groups"):
+        TrainConfig.from_dict({"loss": {"style_align": 0.5}})
+    with pytest.raises(ConfigError, match="data_groups"):
+        TrainConfig.from_dict({"data_groups": [-1]})
+
+
 # ─────────────────────────── frozen features (Whisper) ───────────────────────────
 
 
