@@ -354,7 +354,7 @@ def test_style_align_value_and_gradient_match_the_centres_objective() -> None:
     assert float((ma[0] - ma[1]).norm()) < float((m[0] - m[1]).norm())
     # one group: nothing to align
     one = Lo.style_align_loss(s, mu, ids, torch.zeros(7, dtype=torch.long))
-    assert float(one) == 0.0
+    assert float(one.detach()) == 0.0
 
 
 def test_criterion_style_align_needs_groups() -> None:
