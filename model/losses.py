@@ -159,7 +159,7 @@ def style_contrast_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Ten
     K = mu.shape[0]
     if K < 2:
         return speaker_style.sum() * 0.0
-    d2 = torch.cdist(speaker_style, mu).square()                           # (B, K)
+    d2 = (speaker_style[:, None] - mu[None]).square().sum(-1)              # (B, K)
     pair = torch.cdist(mu, mu).square()
     scale = pair.sum() / (K * (K - 1))                       # mean over the K(K−1) pairs
     logits = -d2 / (temperature * scale.clamp(min=1e-12))
@@ -173,34 +173,36 @@ def style_align_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Tensor
     With two kinds of training data (synthetic speakers and real-looking ones made from
     reconstructed video), the style space can spend its main direction on *which kind* a
     reference is; a real person's reference then sits on one side, and the spread of real
-    people can never match that of all training speakers. This term is
-    A = Σ_g ‖μ̄_g − μ̄‖² / D² — μ̄_g the mean centre of group g, μ̄ the mean of the group means,
-    D² the mean squared distance between two centres — and its gradient reaches the batch's
-    S_r as the gradient of A would reach the centres if they were the batch's styles: each
-    item of group g is moved along −(μ̄_g − μ̄) / (D² · n_g), n_g its group's count in the
-    batch. (The centres are EMAs of S_r, so this moves the group means together over steps.)
+    people can never match that of all training speakers. The term is
+    A(μ') = Σ_g ‖μ̄'_g − μ̄'‖² / D'², μ̄'_g the mean centre of group g, μ̄' the mean of the
+    group means, D'² the mean squared distance between two centres, evaluated on the centres
+    with each batch speaker's row replaced by the batch mean of its S_r (the centres are EMAs
+    of S_r, so this is where the step moves them). Being a ratio, A is blind to the scale of
+    the style space and its gradient has no component that shrinks or inflates it.
 
     Args:
         speaker_style: S_r (B, d_s). centres: μ (K, d_s), constants. speaker_ids: (B,) long.
         groups: (K,) long, each training speaker's group (TrainConfig.data_groups).
     Returns:
-        a scalar whose value is A and whose gradient is the surrogate above (0 with one group).
+        A, a scalar (0 with one group).
     """
     mu = centres.detach().to(speaker_style)
+    K = mu.shape[0]
     g = groups.to(mu.device).long()
     present = torch.unique(g)
-    if present.numel() < 2:
+    if present.numel() < 2 or K < 2:
         return speaker_style.sum() * 0.0
-    means = torch.stack([mu[g == k].mean(0) for k in present])            # (G, d_s)
-    dev = means - means.mean(0)                                           # μ̄_g − μ̄
-    K = mu.shape[0]
-    scale = (torch.cdist(mu, mu).square().sum() / (K * (K - 1))).clamp(min=1e-12)
-    value = dev.square().sum() / scale
-    row = torch.searchsorted(present, g[speaker_ids.to(g.device).long()])   # (B,) group row
-    counts = torch.bincount(row, minlength=present.numel()).to(mu)
-    pull = dev[row] / counts[row, None]                                   # (B, d_s)
-    surrogate = 2.0 * (speaker_style * pull).sum() / scale
-    return value + surrogate - surrogate.detach()
+    ids = speaker_ids.to(mu.device).long()
+    sums = torch.zeros_like(mu).index_add(0, ids, speaker_style)
+    counts = torch.zeros(K, dtype=mu.dtype, device=mu.device).index_add(
+        0, ids, torch.ones_like(ids, dtype=mu.dtype))
+    seen = (counts > 0)[:, None]
+    cur = torch.where(seen, sums / counts.clamp(min=1)[:, None], mu)      # μ' (K, d_s)
+    means = torch.stack([cur[g == k].mean(0) for k in present])           # (G, d_s)
+    # mean over the K(K − 1) ordered pairs of ‖c_i − c_j‖² = 2 Σ_k ‖c_k − c̄‖² / (K − 1)
+    # (no square root: smooth where two centres coincide)
+    d2 = 2.0 * (cur - cur.mean(0)).square().sum() / (K - 1)
+    return (means - means.mean(0)).square().sum() / d2.clamp(min=1e-12)
 
 
 def local_contrastive_loss(audio_features: Tensor, motion_features: Tensor,

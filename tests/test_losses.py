@@ -331,28 +331,37 @@ def test_criterion_adds_the_style_contrast_only_when_weighted() -> None:
 # ─────────────────────────────── group alignment of the styles ───────────────────────────────
 
 
-def test_style_align_value_and_gradient_match_the_centres_objective() -> None:
+def test_style_align_is_the_groups_objective_on_the_moved_centres() -> None:
     g = torch.Generator().manual_seed(1)
     mu = torch.randn(7, 3, generator=g, dtype=torch.float64)
     mu[4:] += 2.0                                              # group 1 sits apart
     groups = torch.tensor([0, 0, 0, 0, 1, 1, 1])
-    ids = torch.arange(7)                                      # one item per speaker
-    s = mu.clone().requires_grad_(True)
+
+    def objective(c: torch.Tensor) -> torch.Tensor:
+        m = torch.stack([c[:4].mean(0), c[4:].mean(0)])
+        d2 = sum(((c[i] - c[j]) ** 2).sum() for i in range(7) for j in range(7) if i != j)
+        return (m - m.mean(0)).square().sum() / (d2 / 42)
+
+    ids = torch.tensor([0, 0, 5])                  # speaker 0 twice, speaker 5 once
+    s = (mu[ids] + 0.1 * torch.randn(3, 3, generator=g, dtype=torch.float64)
+         ).requires_grad_(True)
     a = Lo.style_align_loss(s, mu, ids, groups)
+    moved = mu.clone()
+    moved[0] = s[:2].mean(0)
+    moved[5] = s[2]
+    assert float(a.detach()) == pytest.approx(float(objective(moved.detach())), rel=1e-9)
     a.backward()
-    D2 = torch.cdist(mu, mu).square().sum() / 42
-    m = torch.stack([mu[:4].mean(0), mu[4:].mean(0)])
-    assert float(a.detach()) == pytest.approx(float((m - m.mean(0)).square().sum() / D2), rel=1e-9)
-    # the same as differentiating A through the centres (D² held fixed)
-    c = mu.clone().requires_grad_(True)
-    mc = torch.stack([c[:4].mean(0), c[4:].mean(0)])
-    ((mc - mc.mean(0)).square().sum() / D2).backward()
-    torch.testing.assert_close(s.grad, c.grad)
+    assert float(s.grad.abs().sum()) > 0
+    # scale-free: the same for an inflated space, and no gradient along the scale direction
+    big = Lo.style_align_loss(10 * s.detach(), 10 * mu, ids, groups)
+    assert float(big) == pytest.approx(float(a.detach()), rel=1e-9)
+    full = mu.clone().requires_grad_(True)                 # every speaker once, at its centre
+    Lo.style_align_loss(full, mu, torch.arange(7), groups).backward()
+    assert abs(float((full.grad * mu).sum())) < 1e-9 * float(full.grad.norm() * mu.norm())
     # a descent step moves the groups' means together
-    after = mu - 0.5 * s.grad
-    ma = torch.stack([after[:4].mean(0), after[4:].mean(0)])
-    assert float((ma[0] - ma[1]).norm()) < float((m[0] - m[1]).norm())
-    # one group: nothing to align
+    after = mu - 0.2 * full.grad
+    gap = float((mu[:4].mean(0) - mu[4:].mean(0)).norm())
+    assert float((after[:4].mean(0) - after[4:].mean(0)).norm()) < gap
     one = Lo.style_align_loss(s, mu, ids, torch.zeros(7, dtype=torch.long))
     assert float(one.detach()) == 0.0
 
