@@ -369,10 +369,10 @@ class StyleSpeakerCriterion(nn.Module):
             target_motion: (B, T, V, 3) ground truth, data units.
             speaker_ids: (B,) long one-hot indices. motion_scale: ``mesh.motion_scale``.
         Returns:
-            (total, terms): terms has ``rec``, ``lip_gap`` and ``style_contrast`` (0 when
-            off), ``style``
-            (= ``style_pred`` + ``style_centre``), ``trend``, ``lcon`` (= ``lcon_contrast``
-            + ``lcon_l1``), unweighted, detached except ``total``.
+            (total, terms): terms has ``rec``, ``lip_gap``, ``style_contrast`` and
+            ``style_align`` (each 0 when off), ``style`` (= ``style_pred`` +
+            ``style_centre``), ``trend``, ``lcon`` (= ``lcon_contrast`` + ``lcon_l1``),
+            unweighted, detached except ``total``.
         """
         w = self.weights
         mask, pred = out.frame_mask, out.displacement
