@@ -122,6 +122,32 @@ def bilabial_offset(video: Path, seq: Any, max_frames: int = 12) -> int | None:
     return None if best is None else best[1]
 
 
+# Each clip is split three ways (in sync, halves swapped, as the file is): its reconstruction,
+# audio, /p b m/ check and offset are computed once per run, not once per way.
+_CLIPS: dict[str, tuple[Any, np.ndarray, int, int | None]] = {}
+_OFFSETS: dict[tuple[str, int], Any] = {}
+
+
+def clip_inputs(video: Path) -> tuple[Any, np.ndarray, int, int | None]:
+    """(reconstruction at 30 fps, audio from the container's start, its rate, the /p b m/
+    check) of ``video``, read once per run."""
+    key = str(video)
+    if key not in _CLIPS:
+        seq = _bench.reconstruct(video, 30.0)
+        samples, sr = extract_audio(video, sr=16000)
+        _CLIPS[key] = (seq, samples, sr, bilabial_offset(video, seq))
+    return _CLIPS[key]
+
+
+def clip_offset(video: Path, lm: Any) -> Any:
+    """:func:`estimate_av_offset` of ``video`` with ``lm``, found once per run."""
+    key = (str(video), id(lm))
+    if key not in _OFFSETS:
+        seq, samples, sr, _ = clip_inputs(video)
+        _OFFSETS[key] = estimate_av_offset(seq, samples, sr, lm)
+    return _OFFSETS[key]
+
+
 def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
                swap: bool = False) -> Case | None:
     """First half → style, second half → speech + truth; None for a too-short clip.
@@ -130,14 +156,13 @@ def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
     mean training style as the lip reader, so no style being compared has a say) is removed
     from the scored half's speech; False scores the file as it is. ``swap``: the other way
     round (second half → style, first half scored), the benchmark's second look."""
-    seq = _bench.reconstruct(video, 30.0)
+    seq, samples, sr, pbm = clip_inputs(video)
     half = seq.num_frames // 2
     if half < MIN_REFERENCE_FRAMES:
         return None
     first, second = seq.slice(0, half), seq.slice(half, seq.num_frames)
     ref, scored, t0 = (second, first, 0) if swap else (first, second, half)
-    samples, sr = extract_audio(video, sr=16000)
-    off = estimate_av_offset(seq, samples, sr, lm) if sync else None
+    off = clip_offset(video, lm) if sync else None
     k = off.frames if off is not None else 0
     # the audio from the container's start (frame 0 is the first video frame; only talk_1's
     # video starts later, 33 ms, which the found k then includes); frame t is heard at
@@ -150,7 +175,7 @@ def split_clip(video: Path, name: str, group: str, lm: Any, sync: bool = True,
     speech = Audio(samples=x, sample_rate=sr, source=str(video))
     style = extract_style([ref], lm, name=name)
     return Case(name, group, style, ref.vertices - ref.template, speech, scored, k,
-                bilabial_offset(video, seq), off.curve if off is not None else ())
+                pbm, off.curve if off is not None else ())
 
 
 def group_of(name: str) -> str:

@@ -137,6 +137,12 @@ def style_loss(style: Tensor, target_style: Tensor, speaker_style: Tensor, centr
     return pred_term, centre_term
 
 
+def _mean_pair_sq(c: Tensor) -> Tensor:
+    """D²: the mean of ‖c_i − c_j‖² over the K(K − 1) ordered pairs of rows of c (K, d),
+    = 2 Σ_k ‖c_k − c̄‖² / (K − 1) (no square root: smooth where two rows coincide); K ≥ 2."""
+    return 2.0 * (c - c.mean(0)).square().sum() / (c.shape[0] - 1)
+
+
 def style_contrast_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Tensor,
                         temperature: float) -> Tensor:
     """Between-speaker contrast of S_r against all K centres (not in the paper).
@@ -160,9 +166,7 @@ def style_contrast_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Ten
     if K < 2:
         return speaker_style.sum() * 0.0
     d2 = (speaker_style[:, None] - mu[None]).square().sum(-1)              # (B, K)
-    pair = torch.cdist(mu, mu).square()
-    scale = pair.sum() / (K * (K - 1))                       # mean over the K(K−1) pairs
-    logits = -d2 / (temperature * scale.clamp(min=1e-12))
+    logits = -d2 / (temperature * _mean_pair_sq(mu).clamp(min=1e-12))
     return F.cross_entropy(logits, speaker_ids.to(logits.device).long())
 
 
@@ -199,10 +203,7 @@ def style_align_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Tensor
     seen = (counts > 0)[:, None]
     cur = torch.where(seen, sums / counts.clamp(min=1)[:, None], mu)      # μ' (K, d_s)
     means = torch.stack([cur[g == k].mean(0) for k in present])           # (G, d_s)
-    # mean over the K(K − 1) ordered pairs of ‖c_i − c_j‖² = 2 Σ_k ‖c_k − c̄‖² / (K − 1)
-    # (no square root: smooth where two centres coincide)
-    d2 = 2.0 * (cur - cur.mean(0)).square().sum() / (K - 1)
-    return (means - means.mean(0)).square().sum() / d2.clamp(min=1e-12)
+    return (means - means.mean(0)).square().sum() / _mean_pair_sq(cur).clamp(min=1e-12)
 
 
 def local_contrastive_loss(audio_features: Tensor, motion_features: Tensor,
