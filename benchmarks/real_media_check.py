@@ -297,6 +297,7 @@ def style_space(cases: list[Case], lm: Any) -> dict[str, Any]:
                            "top_weight": r["top_primitives"][0]["weight"],
                            "norm": r["style_norm"]} for c, r in zip(cases, rows, strict=True)]}
     out["spread_ratio"] = out["real_pairwise"] / out["centre_pairwise"]
+    out["spread_leave_one_out"] = spread_leave_one_out(S, mu)
     return out
 
 
@@ -319,6 +320,53 @@ def consistency(names: list[str], first: np.ndarray, second: np.ndarray) -> dict
             "ratio": float(np.diag(d).mean() / d[off].mean()),
             "reidentified": int(sum(r == 1 for r in ranks)), "clips": n,
             "ranks": dict(zip(names, ranks, strict=True))}
+
+
+def uncertainty(clusters: list[list[dict[str, Any]]], draws: int = 2000, seed: int = 0
+                ) -> dict[str, Any]:
+    """How sure are the two per-clip bars? A bootstrap over the clips.
+
+    Twelve short clips decide the bars, and seeds alone moved the best-quarter count 3-7/12.
+    The clips are resampled with replacement (each cluster, e.g. a clip's two halves, is drawn
+    whole, so a clip is never split); each draw pools its rows as ``summary`` does.
+
+    Args:
+        clusters: C lists of rows (``own_lve_mm``, ``other_lve_mm``, ``own_rank``,
+            ``references``). draws: bootstrap draws. seed: the generator's seed (fixed, so a
+            re-run on the same rows gives the same numbers).
+    Returns:
+        ``margin_interval`` (5th and 95th percentile of 1 − own/other), ``p_margin_bar`` (the
+        share of draws with a margin ≥ 5 %), ``quarter_interval`` (the same percentiles of the
+        best-quarter share), ``p_quarter_bar`` (share of draws with ≥ half in the best
+        quarter), ``clusters``, ``draws``.
+    """
+    own = np.array([sum(r["own_lve_mm"] for r in c) for c in clusters])
+    other = np.array([sum(r["other_lve_mm"] for r in c) for c in clusters])
+    quarter = np.array([sum(r["own_rank"] <= max(1, r["references"] // 4) for r in c)
+                        for c in clusters], dtype=float)
+    size = np.array([len(c) for c in clusters], dtype=float)
+    idx = np.random.default_rng(seed).integers(0, len(clusters), (draws, len(clusters)))
+    # pooled means: the sums over the drawn clusters over their row counts cancel for the ratio
+    margin = 1 - own[idx].sum(1) / other[idx].sum(1)
+    share = quarter[idx].sum(1) / size[idx].sum(1)
+    return {"margin_interval": [float(x) for x in np.percentile(margin, [5, 95])],
+            "p_margin_bar": float((margin >= 0.05).mean()),
+            "quarter_interval": [float(x) for x in np.percentile(share, [5, 95])],
+            "p_quarter_bar": float((share >= 0.5).mean()),
+            "clusters": len(clusters), "draws": draws}
+
+
+def spread_leave_one_out(S: np.ndarray, mu: np.ndarray) -> list[float]:
+    """The spread ratio's range when one real reference is left out.
+
+    Args:
+        S: (N, d_s) the real references' S_r. mu: (K, d_s) the training centres.
+    Returns:
+        [min, max] of pairwise(S without row i) / pairwise(mu) over i.
+    """
+    c = pairwise(mu)
+    r = [pairwise(np.delete(S, i, axis=0)) / c for i in range(len(S))]
+    return [float(min(r)), float(max(r))]
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -429,6 +477,22 @@ def markdown(res: dict[str, Any]) -> str:
               f"({sp['real_dominant_primitives']}) — {met('spread')}",
               f"- (issue 6) mean inner-lip gap r ≥ 0.35: {s['own_gap_r']:.3f} — "
               f"{met('gap_r')}", ""]
+    un_ = res.get("uncertainty")
+    if un_:
+        f, bh = un_["reference_first_half"], un_["both_halves"]
+        loo = sp.get("spread_leave_one_out")
+        lines += [f"How sure (a bootstrap over the clips, {f['draws']} draws, `uncertainty`): "
+                  f"own below other, 90 % interval {f['margin_interval'][0]:.1%} to "
+                  f"{f['margin_interval'][1]:.1%}, ≥ 5 % in {f['p_margin_bar']:.0%} of the "
+                  f"draws; best-quarter share {f['quarter_interval'][0]:.0%} to "
+                  f"{f['quarter_interval'][1]:.0%}, ≥ half in {f['p_quarter_bar']:.0%}. Both "
+                  f"halves in turn (each clip drawn with both its halves): "
+                  f"{bh['margin_interval'][0]:.1%} to {bh['margin_interval'][1]:.1%} "
+                  f"(≥ 5 % in {bh['p_margin_bar']:.0%}), best-quarter share "
+                  f"{bh['quarter_interval'][0]:.0%} to {bh['quarter_interval'][1]:.0%} (≥ half "
+                  f"in {bh['p_quarter_bar']:.0%})."
+                  + (f" The spread with any one reference left out: {loo[0]:.0%} to "
+                     f"{loo[1]:.0%}." if loo else ""), ""]
     sw = res["swapped"]
     a, bo = sw["summary"], sw["both"]
     lines += ["### A second look: the other half as the reference", "",
@@ -592,6 +656,11 @@ def main() -> None:
     both = summary(rows + sw_rows)
     firsts = {c.name: c.style.speaker_style for c in cases}
     paired = [c for c in swapped if c.name in firsts]
+    by_clip = {r["clip"]: [r] for r in rows}
+    for r in sw_rows:
+        by_clip.setdefault(r["clip"], []).append(r)
+    sure = {"reference_first_half": uncertainty([[r] for r in rows]),
+            "both_halves": uncertainty(list(by_clip.values()))}
     cons = consistency([c.name for c in paired], np.array([firsts[c.name] for c in paired]),
                        np.array([c.style.speaker_style for c in paired]))
     # the same with the files' audio as it is (no offset removed): given beside
@@ -607,7 +676,7 @@ def main() -> None:
     res = {"date": _bench.timestamp(), "checkpoint": args.checkpoint,
            "machine": f"{_bench.machine_torch()}, 1 thread", "rows": rows + seen_rows,
            "groups": groups, "summary": s, "bars": bars, "style_space": sp,
-           "unsynced": unsynced, "swapped": {
+           "uncertainty": sure, "unsynced": unsynced, "swapped": {
                "rows": [{k: r[k] for k in ("clip", "own_lve_mm", "other_lve_mm", "own_rank")}
                         for r in sw_rows], "summary": summary(sw_rows), "both": both,
                "consistency": cons},

@@ -86,3 +86,43 @@ def test_consistency_counts_reidentified_clips():
     assert 0 < c["ratio"] < 1
     same = rm.consistency(["a", "b", "c"], first, first)
     assert same["same_clip"] == 0.0 and same["reidentified"] == 3
+
+
+def _row(own: float, other: float, rank: int) -> dict:
+    return {"own_lve_mm": own, "other_lve_mm": other, "own_rank": rank, "references": 12}
+
+
+def test_uncertainty_of_a_uniform_set_is_a_point():
+    rows = [[_row(0.9, 1.0, 2)] for _ in range(6)]              # every clip 10 % below, quarter
+    u = rm.uncertainty(rows, draws=200)
+    assert u["margin_interval"] == pytest.approx([0.1, 0.1])
+    assert u["p_margin_bar"] == 1.0 and u["p_quarter_bar"] == 1.0
+    assert u["quarter_interval"] == pytest.approx([1.0, 1.0]) and u["clusters"] == 6
+
+
+def test_uncertainty_widens_with_disagreeing_clips_and_is_reproducible():
+    rows = [[_row(0.5, 1.0, 1)], [_row(1.5, 1.0, 12)]] * 4     # half help a lot, half hurt
+    u = rm.uncertainty(rows, draws=2000, seed=3)
+    lo, hi = u["margin_interval"]
+    assert lo < 0.0 < hi                                          # pooled margin is 0
+    assert 0.2 < u["p_margin_bar"] < 0.8 and 0.3 < u["p_quarter_bar"] < 0.9
+    assert rm.uncertainty(rows, draws=2000, seed=3) == u
+
+
+def test_uncertainty_draws_clusters_whole():
+    # a clip's two halves: one helps, one hurts by the same amount; drawn together they cancel
+    pair = [_row(0.8, 1.0, 1), _row(1.2, 1.0, 12)]
+    u = rm.uncertainty([pair] * 5, draws=300)
+    assert u["margin_interval"] == pytest.approx([0.0, 0.0], abs=1e-12)
+    assert u["quarter_interval"] == pytest.approx([0.5, 0.5])
+
+
+def test_spread_leave_one_out_brackets_the_full_ratio():
+    rng = np.random.default_rng(0)
+    S, mu = rng.normal(size=(8, 4)), rng.normal(size=(20, 4)) * 2
+    lo, hi = rm.spread_leave_one_out(S, mu)
+    full = rm.pairwise(S) / rm.pairwise(mu)
+    assert lo <= full <= hi and lo < hi
+    outlier = np.vstack([S, 50 * np.ones(4)])                   # one far reference inflates it
+    lo2, hi2 = rm.spread_leave_one_out(outlier, mu)
+    assert lo2 == pytest.approx(full) and hi2 > 3 * full       # leaving it out: the rest
