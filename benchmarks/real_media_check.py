@@ -15,7 +15,9 @@ training style, rescaled per region (lower face, upper face) and axis so that it
 matches the reference's (*amplitude*), and also shifted so that its per-vertex mean matches
 the reference's (*amplitude + rest*). Then ``inspect``'s nearest training speaker and
 dominant primitive for each real reference, and the spread of the real styles against the
-training speakers'.
+training speakers'. How sure the per-clip bars are: a bootstrap over the clips (``uncertainty``:
+intervals of the margin and the best-quarter share, the share of draws meeting each bar) and
+the spread with any one reference left out.
 
 Reference rule: the reference is the first half of the clip, whatever its length (the real
 clips are 1.5–5 s, far below the 60 s reference window); a clip with fewer than
