@@ -328,7 +328,7 @@ def uncertainty(clusters: list[list[dict[str, Any]]], draws: int = 2000, seed: i
                 ) -> dict[str, Any]:
     """How sure are the two per-clip bars? A bootstrap over the clips.
 
-    Twelve short clips decide the bars, and seeds alone moved the best-quarter count 3-7/12.
+    Twelve short clips decide the bars (four seeds of one recipe: 3-8/12 in the best quarter).
     The clips are resampled with replacement (each cluster, e.g. a clip's two halves, is drawn
     whole, so a clip is never split); each draw pools its rows as ``summary`` does.
 
@@ -348,7 +348,7 @@ def uncertainty(clusters: list[list[dict[str, Any]]], draws: int = 2000, seed: i
                         for c in clusters], dtype=float)
     size = np.array([len(c) for c in clusters], dtype=float)
     idx = np.random.default_rng(seed).integers(0, len(clusters), (draws, len(clusters)))
-    # pooled means: the sums over the drawn clusters over their row counts cancel for the ratio
+    # the margin of pooled means: a ratio of sums (the row counts cancel), as ``summary``'s
     margin = 1 - own[idx].sum(1) / other[idx].sum(1)
     share = quarter[idx].sum(1) / size[idx].sum(1)
     return {"margin_interval": [float(x) for x in np.percentile(margin, [5, 95])],
@@ -479,9 +479,9 @@ def markdown(res: dict[str, Any]) -> str:
               f"({sp['real_dominant_primitives']}) — {met('spread')}",
               f"- (issue 6) mean inner-lip gap r ≥ 0.35: {s['own_gap_r']:.3f} — "
               f"{met('gap_r')}", ""]
-    un_ = res.get("uncertainty")
-    if un_:
-        f, bh = un_["reference_first_half"], un_["both_halves"]
+    sure = res.get("uncertainty")
+    if sure:
+        f, bh = sure["reference_first_half"], sure["both_halves"]
         loo = sp.get("spread_leave_one_out")
         lines += [f"How sure (a bootstrap over the clips, {f['draws']} draws, `uncertainty`): "
                   f"own below other, 90 % interval {f['margin_interval'][0]:.1%} to "
