@@ -344,8 +344,7 @@ def uncertainty(clusters: list[list[dict[str, Any]]], draws: int = 2000, seed: i
     """
     own = np.array([sum(r["own_lve_mm"] for r in c) for c in clusters])
     other = np.array([sum(r["other_lve_mm"] for r in c) for c in clusters])
-    quarter = np.array([sum(r["own_rank"] <= max(1, r["references"] // 4) for r in c)
-                        for c in clusters], dtype=float)
+    quarter = np.array([sum(map(in_best_quarter, c)) for c in clusters], dtype=float)
     size = np.array([len(c) for c in clusters], dtype=float)
     idx = np.random.default_rng(seed).integers(0, len(clusters), (draws, len(clusters)))
     # the margin of pooled means: a ratio of sums (the row counts cancel), as ``summary``'s
@@ -371,12 +370,17 @@ def spread_leave_one_out(S: np.ndarray, mu: np.ndarray) -> list[float]:
     return [float(min(r)), float(max(r))]
 
 
+def in_best_quarter(row: dict[str, Any]) -> bool:
+    """Does the row's own style rank in the best quarter of its references (at least rank 1)?"""
+    return row["own_rank"] <= max(1, row["references"] // 4)
+
+
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     def mean(k: str) -> float:
         return float(np.nanmean([r[k] for r in rows]))
 
     n = len(rows)
-    quarter = [r["own_rank"] <= max(1, r["references"] // 4) for r in rows]
+    quarter = [in_best_quarter(r) for r in rows]
     own, other = mean("own_lve_mm"), mean("other_lve_mm")
     return {"clips": n, "own_lve_mm": own, "other_lve_mm": other,
             "own_below_other": 1 - own / other, "own_better": int(sum(

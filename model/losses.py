@@ -194,12 +194,11 @@ def style_align_loss(speaker_style: Tensor, centres: Tensor, speaker_ids: Tensor
     K = mu.shape[0]
     g = groups.to(mu.device).long()
     present = torch.unique(g)
-    if present.numel() < 2 or K < 2:
+    if present.numel() < 2:                          # also covers K < 2
         return speaker_style.sum() * 0.0
     ids = speaker_ids.to(mu.device).long()
     sums = torch.zeros_like(mu).index_add(0, ids, speaker_style)
-    counts = torch.zeros(K, dtype=mu.dtype, device=mu.device).index_add(
-        0, ids, torch.ones_like(ids, dtype=mu.dtype))
+    counts = torch.bincount(ids, minlength=K).to(mu.dtype)
     seen = (counts > 0)[:, None]
     cur = torch.where(seen, sums / counts.clamp(min=1)[:, None], mu)      # μ' (K, d_s)
     means = torch.stack([cur[g == k].mean(0) for k in present])           # (G, d_s)
