@@ -923,18 +923,23 @@ def corpus_pseudo_speakers_cmd(
     keep_rest: Annotated[bool, typer.Option(
         "--keep-rest", help="Scale the motion about the source's mean displacement (the "
         "pseudo-speakers keep its held expression).")] = False,
+    rest_range: Annotated[tuple[float, float], typer.Option(
+        "--rest-range", help="Draw each speaker's share of the source's held expression that "
+        "stays unscaled uniformly in LO HI (0 0 = none, the default; --keep-rest = 1 for "
+        "all).")] = (0.0, 0.0),
     quiet: Quiet = False,
     force: Force = False,
 ) -> None:
     """Real pseudo-speakers: the source speaker's motion with other manners (amplitude per
     region, width, asymmetry, smoothing) and the same speech, for the style path
     (docs/corpus.md)."""
-    from stylespeaker.model.corpus.pseudo_speakers import corpus_pseudo_speakers
+    from stylespeaker.model.corpus.pseudo_speakers import PseudoRanges, corpus_pseudo_speakers
 
     with _progress(quiet, "building pseudo-speakers") as cb:
         out = corpus_pseudo_speakers(source, outdir, speakers=speakers,
                                      train_per_speaker=train_per_speaker,
                                      val_per_speaker=val_per_speaker, seed=seed,
+                                     ranges=PseudoRanges(rest=tuple(rest_range)),
                                      keep_rest=keep_rest, force=force,
                                      progress=_stage_progress(cb))
     if not quiet:

@@ -222,3 +222,65 @@ def test_keep_rest_scales_about_the_source_mean(tmp_path, fm, masks):
         kept = np.abs(np.concatenate(vs).mean(0) - rest).max()
         scaled = np.abs(np.concatenate(pmeans[subj]).mean(0) - rest).max()
         assert kept < 0.2 * scaled, subj
+
+
+def test_rest_range_point_keeps_the_default_draws():
+    # a point range draws nothing: every other factor is what the plain ranges give, so the
+    # shipped corpus (rest (0, 0)) is unchanged by the option's existence
+    plain = P.draw_styles(6, np.random.default_rng(3))
+    point = P.draw_styles(6, np.random.default_rng(3), P.PseudoRanges(rest=(0.4, 0.4)))
+    for a, b in zip(plain, point, strict=True):
+        assert a.rest == 0.0 and b.rest == 0.4
+        assert (a.lower, a.upper, a.width, a.asymmetry, a.smoothing) == \
+               (b.lower, b.upper, b.width, b.asymmetry, b.smoothing)
+    drawn = P.draw_styles(200, np.random.default_rng(3), P.PseudoRanges(rest=(0.2, 0.9)))
+    rests = np.array([s.rest for s in drawn])
+    assert rests.min() >= 0.2 and rests.max() <= 0.9 and rests.std() > 0.1
+
+
+def test_rest_range_keeps_each_speakers_share_of_the_rest(tmp_path, fm, masks):
+    src = _source(tmp_path / "src", fm)
+    tpl = L.read_templates(src / L.TEMPLATES)["spk"].astype(np.float64)
+    rest = P.source_rest(src, json.loads((src / L.METADATA).read_text()), tpl)
+    out = P.corpus_pseudo_speakers(src, tmp_path / "part", speakers=4, train_per_speaker=3,
+                                   val_per_speaker=0, seed=5,
+                                   ranges=P.PseudoRanges(rest=(0.0, 1.0)))
+    meta = json.loads((out / L.METADATA).read_text())
+    assert meta["keep_rest"] is False and meta["transform"].startswith("motion' = ρr + S")
+    assert meta["ranges"]["rest"] == [0.0, 1.0]
+    rhos = set()
+    for sid, u in meta["utterances"].items():
+        st = P.PseudoStyle(**meta["speakers"][u["subject"]]["style"])
+        rhos.add(st.rest)
+        m0 = L.read_vertices(src / L.VERTICES_DIR / f"{u['source_utterance']}.npy") - tpl
+        v = L.read_vertices(out / L.VERTICES_DIR / f"{sid}.npy") - tpl
+        want = st.rest * rest + P.transform_motion(m0 - st.rest * rest, st,
+                                                   P.scale_field(st, tpl, *masks))
+        np.testing.assert_allclose(v, want, atol=1e-6)
+    assert len(rhos) == 4 and all(0.0 <= r <= 1.0 for r in rhos)
+    # keep_rest is the range's end point 1 for every speaker
+    kr = P.corpus_pseudo_speakers(src, tmp_path / "kr", speakers=2, train_per_speaker=2,
+                                  val_per_speaker=0, seed=5, keep_rest=True)
+    kmeta = json.loads((kr / L.METADATA).read_text())
+    assert {s["style"]["rest"] for s in kmeta["speakers"].values()} == {1.0}
+
+
+def test_rest_range_errors(tmp_path, fm):
+    src = _source(tmp_path / "src", fm)
+    with pytest.raises(InputError, match=r"rest range \(0.5, 0.2\)"):
+        P.corpus_pseudo_speakers(src, tmp_path / "a", ranges=P.PseudoRanges(rest=(0.5, 0.2)))
+    with pytest.raises(InputError, match=r"rest range \(0, 1.5\)"):
+        P.corpus_pseudo_speakers(src, tmp_path / "b", ranges=P.PseudoRanges(rest=(0.0, 1.5)))
+    with pytest.raises(InputError, match="exclude each other"):
+        P.corpus_pseudo_speakers(src, tmp_path / "c", keep_rest=True,
+                                 ranges=P.PseudoRanges(rest=(0.0, 1.0)))
+    r = CliRunner().invoke(app, ["corpus", "pseudo-speakers", str(src), str(tmp_path / "d"),
+                                 "--speakers", "2", "--train-per-speaker", "2",
+                                 "--rest-range", "0.5", "0.2", "-q"])
+    assert r.exit_code != 0 and "rest range" in r.output and "Traceback" not in r.output
+    assert not any((tmp_path / n).exists() for n in "abcd")
+    r = CliRunner().invoke(app, ["corpus", "pseudo-speakers", str(src), str(tmp_path / "e"),
+                                 "--speakers", "2", "--train-per-speaker", "2",
+                                 "--rest-range", "0", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "e" / L.METADATA).read_text())["ranges"]["rest"] == [0, 1]

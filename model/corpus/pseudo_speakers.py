@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -59,6 +59,10 @@ class PseudoStyle:
     width: float
     asymmetry: float
     smoothing: float
+    rest: float = 0.0
+    """Share ρ of the source's held expression r (:func:`source_rest`) left unscaled: the
+    factors act on motion − ρr. 0 = the manner scales the held expression with the motion,
+    1 = it is kept (``keep_rest``)."""
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,9 @@ class PseudoRanges:
     width: tuple[float, float] = (0.75, 1.8)
     asymmetry: float = 0.25
     smoothing: tuple[float, float] = (0.0, 1.5)
+    rest: tuple[float, float] = (0.0, 0.0)
+    """ρ of :class:`PseudoStyle`, uniform; drawn only when the range is not a point, after a
+    speaker's other factors, so that a point range leaves every other draw as it was."""
 
 
 def draw_styles(n: int, rng: np.random.Generator,
@@ -84,10 +91,14 @@ def draw_styles(n: int, rng: np.random.Generator,
     def logu(lo_hi: tuple[float, float]) -> float:
         return float(math.exp(rng.uniform(math.log(lo_hi[0]), math.log(lo_hi[1]))))
 
-    return [PseudoStyle(lower=logu(ranges.lower), upper=logu(ranges.upper),
-                        width=logu(ranges.width),
-                        asymmetry=float(rng.uniform(-ranges.asymmetry, ranges.asymmetry)),
-                        smoothing=float(rng.uniform(*ranges.smoothing))) for _ in range(n)]
+    def one() -> PseudoStyle:
+        st = dict(lower=logu(ranges.lower), upper=logu(ranges.upper), width=logu(ranges.width),
+                  asymmetry=float(rng.uniform(-ranges.asymmetry, ranges.asymmetry)),
+                  smoothing=float(rng.uniform(*ranges.smoothing)))
+        lo, hi = ranges.rest
+        return PseudoStyle(**st, rest=float(rng.uniform(lo, hi)) if hi > lo else float(lo))
+
+    return [one() for _ in range(n)]
 
 
 def smooth_mask(indices: np.ndarray, faces: np.ndarray, num_vertices: int,
@@ -196,7 +207,8 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
             (:func:`source_rest`) instead of about its template, so that the pseudo-speakers
             share the source's held expression and differ only in how they move. Without it
             a manner scales the held expression too, a cue that tells the pseudo-speakers
-            apart but that real people hardly differ in (docs/corpus.md).
+            apart but that real people hardly differ in (docs/corpus.md). Sets every
+            speaker's ρ to 1; ``ranges.rest`` (ρ drawn per speaker) is the partial form.
 
     Returns:
         ``outdir``; its ``metadata.json`` lists each pseudo-speaker's :class:`PseudoStyle`.
@@ -211,6 +223,12 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
     meta = L.read_metadata(src / L.METADATA)
     if speakers < 1 or train_per_speaker < 1 or val_per_speaker < 0:
         raise InputError(src, "speakers and train_per_speaker must be >= 1")
+    lo, hi = ranges.rest
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise InputError(src, f"rest range ({lo:g}, {hi:g}) must satisfy 0 <= lo <= hi <= 1")
+    if keep_rest and (lo, hi) != (0.0, 0.0):
+        raise InputError(src, "keep_rest and a rest range exclude each other (keep_rest = "
+                              "a rest of 1 for every speaker)")
     subjects = sorted({u["subject"] for u in meta["utterances"].values()})
     if len(subjects) != 1:
         raise InputError(src / L.METADATA, f"needs a one-speaker corpus, has {len(subjects)} "
@@ -223,9 +241,11 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
                                            "regions are needed)")
     template = L.read_templates(src / L.TEMPLATES)[subject].astype(np.float64)
     lower, upper = region_masks(fm)
-    about = source_rest(src, meta, template) if keep_rest else None
     rng = np.random.default_rng(seed)
     styles = draw_styles(speakers, rng, ranges)
+    if keep_rest:
+        styles = [replace(st, rest=1.0) for st in styles]
+    r = source_rest(src, meta, template) if any(st.rest > 0 for st in styles) else None
     pools = {s: sorted(meta["splits"].get(s, [])) for s in ("train", "val")}
     want = {"train": train_per_speaker, "val": val_per_speaker}
     out = check_output(outdir, force)
@@ -238,6 +258,7 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
             (tmp / d).mkdir()
         for k, (name, style) in enumerate(zip(names, styles, strict=True)):
             field = scale_field(style, template, lower, upper)
+            about = style.rest * r if r is not None and style.rest > 0 else None
             for split in ("train", "val"):
                 pool = pools[split]
                 n = min(want[split], len(pool))
@@ -252,7 +273,7 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
         L.write_faces(tmp, fm.faces, fm.arrays.template)
         L.write_json(tmp / L.METADATA, _metadata(
             src, meta, seed, ranges, has_phones, dict(zip(names, styles, strict=True)), subject,
-            splits, utterances, keep_rest))
+            splits, utterances, keep_rest, partial=hi > lo))
     return out
 
 
@@ -278,7 +299,7 @@ def _write_utterance(src: Path, tmp: Path, meta: dict[str, Any], uid: str, name:
 def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
               has_phones: bool, styles: dict[str, PseudoStyle], subject: str,
               splits: dict[str, list[str]], utterances: dict[str, Any],
-              keep_rest: bool = False) -> dict[str, Any]:
+              keep_rest: bool = False, partial: bool = False) -> dict[str, Any]:
     """``metadata.json`` of a pseudo-speaker corpus (docs/corpus.md)."""
     from ...reconstruction.reconstruct import tool_version
 
@@ -295,7 +316,10 @@ def _metadata(src: Path, meta: dict[str, Any], seed: int, ranges: PseudoRanges,
         "sample_rate": meta["sample_rate"], "face_model": meta.get("face_model", {}),
         "files": files, "subjects": {"train": list(styles), "unseen": []},
         "transform": ("motion' = r + S ⊙ (G_σ * (motion − r)), r = the source's mean "
-                      "displacement" if keep_rest else "motion' = S ⊙ (G_σ * motion)")
+                      "displacement" if keep_rest else
+                      "motion' = ρr + S ⊙ (G_σ * (motion − ρr)), r = the source's mean "
+                      "displacement, ρ = the speaker's rest" if partial
+                      else "motion' = S ⊙ (G_σ * motion)")
                      + "; S from lower/upper amplitude, lower-face width and left/right "
                        "asymmetry on smooth region masks",
         "keep_rest": keep_rest,
