@@ -236,6 +236,14 @@ def test_rest_range_point_keeps_the_default_draws():
     drawn = P.draw_styles(200, np.random.default_rng(3), P.PseudoRanges(rest=(0.2, 0.9)))
     rests = np.array([s.rest for s in drawn])
     assert rests.min() >= 0.2 and rests.max() <= 0.9 and rests.std() > 0.1
+    # with ρ's own generator the manners and the generator's state are the plain draw's
+    g1, g2 = np.random.default_rng(3), np.random.default_rng(3)
+    own = P.draw_styles(6, g1, P.PseudoRanges(rest=(0.0, 1.0)),
+                        rest_rng=np.random.default_rng(9))
+    for a, b in zip(P.draw_styles(6, g2), own, strict=True):
+        assert (a.lower, a.upper, a.width, a.asymmetry, a.smoothing) == \
+               (b.lower, b.upper, b.width, b.asymmetry, b.smoothing)
+    assert g1.uniform() == g2.uniform()
 
 
 def test_rest_range_keeps_each_speakers_share_of_the_rest(tmp_path, fm, masks):
@@ -258,6 +266,13 @@ def test_rest_range_keeps_each_speakers_share_of_the_rest(tmp_path, fm, masks):
                                                    P.scale_field(st, tpl, *masks))
         np.testing.assert_allclose(v, want, atol=1e-6)
     assert len(rhos) == 4 and all(0.0 <= r <= 1.0 for r in rhos)
+    # only the rests differ from the plain corpus: same manners, same sentences
+    plain = json.loads((P.corpus_pseudo_speakers(
+        src, tmp_path / "plain", speakers=4, train_per_speaker=3, val_per_speaker=0,
+        seed=5) / L.METADATA).read_text())
+    assert sorted(plain["utterances"]) == sorted(meta["utterances"])
+    for name, sp in plain["speakers"].items():
+        assert {**meta["speakers"][name]["style"], "rest": 0.0} == sp["style"]
     # keep_rest is the range's end point 1 for every speaker
     kr = P.corpus_pseudo_speakers(src, tmp_path / "kr", speakers=2, train_per_speaker=2,
                                   val_per_speaker=0, seed=5, keep_rest=True)

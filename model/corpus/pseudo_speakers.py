@@ -85,20 +85,26 @@ class PseudoRanges:
 
 
 def draw_styles(n: int, rng: np.random.Generator,
-                ranges: PseudoRanges = PseudoRanges()) -> list[PseudoStyle]:
-    """``n`` pseudo-styles drawn from ``ranges``."""
+                ranges: PseudoRanges = PseudoRanges(),
+                rest_rng: np.random.Generator | None = None) -> list[PseudoStyle]:
+    """``n`` pseudo-styles drawn from ``ranges``.
+
+    ρ (``ranges.rest``, when not a point) comes from ``rest_rng`` (default: ``rng`` after the
+    other factors), so that with its own generator the manners, and every later draw from
+    ``rng``, are those of the corpus without ρ: a rest range changes only the rests."""
 
     def logu(lo_hi: tuple[float, float]) -> float:
         return float(math.exp(rng.uniform(math.log(lo_hi[0]), math.log(lo_hi[1]))))
 
-    def one() -> PseudoStyle:
-        st = dict(lower=logu(ranges.lower), upper=logu(ranges.upper), width=logu(ranges.width),
-                  asymmetry=float(rng.uniform(-ranges.asymmetry, ranges.asymmetry)),
-                  smoothing=float(rng.uniform(*ranges.smoothing)))
-        lo, hi = ranges.rest
-        return PseudoStyle(**st, rest=float(rng.uniform(lo, hi)) if hi > lo else float(lo))
-
-    return [one() for _ in range(n)]
+    styles = [PseudoStyle(lower=logu(ranges.lower), upper=logu(ranges.upper),
+                          width=logu(ranges.width),
+                          asymmetry=float(rng.uniform(-ranges.asymmetry, ranges.asymmetry)),
+                          smoothing=float(rng.uniform(*ranges.smoothing))) for _ in range(n)]
+    lo, hi = ranges.rest
+    if hi > lo:
+        g = rng if rest_rng is None else rest_rng
+        return [replace(st, rest=float(g.uniform(lo, hi))) for st in styles]
+    return [replace(st, rest=float(lo)) for st in styles]
 
 
 def smooth_mask(indices: np.ndarray, faces: np.ndarray, num_vertices: int,
@@ -242,7 +248,8 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
     template = L.read_templates(src / L.TEMPLATES)[subject].astype(np.float64)
     lower, upper = region_masks(fm)
     rng = np.random.default_rng(seed)
-    styles = draw_styles(speakers, rng, ranges)
+    # ρ from a generator of its own: the manners and sentence subsets stay the default's
+    styles = draw_styles(speakers, rng, ranges, rest_rng=np.random.default_rng([seed, 1]))
     if keep_rest:
         styles = [replace(st, rest=1.0) for st in styles]
     r = source_rest(src, meta, template) if any(st.rest > 0 for st in styles) else None
