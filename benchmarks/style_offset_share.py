@@ -1,0 +1,128 @@
+"""How much of the real-clip style effect is the held mouth offset (issue 13 diagnostic).
+
+    python benchmarks/style_offset_share.py [--checkpoint DIR ...] [--out docs/benchmarks]
+
+The real-media benchmark (``real_media_check.py``) scores an animation of a clip's second half
+against the front end's reconstruction of it: lip vertex error (LVE, mm) with the own style
+(from the first half) and with the other clips' styles. Its lips differ from the truth in two
+ways: where they are on average over the half (the held offset; a per-vertex mean over frames)
+and how they move about that mean. This scores the same cases (the same clips, in sync, the
+same references) three ways:
+
+- *LVE*: as the benchmark (max over lip vertices of the per-frame error, mean over frames);
+- *dynamic LVE*: the same after removing each sequence's own per-vertex mean over its frames
+  (prediction and truth alike), so only the motion about the held pose counts;
+- *offset*: max over lip vertices of the distance between the two per-vertex means (mm).
+
+For each: the own style's margin below the mean of the other styles and the number of clips on
+which the own style ranks in the best quarter. If the own style's advantage lives in *offset*
+and vanishes in *dynamic LVE*, the benchmark's per-clip bars reward copying the reference's
+held mouth pose, not its manner of moving.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import _bench
+import numpy as np
+from real_media_check import group_of, split_clip
+
+from stylespeaker.adapt.animate import animate
+from stylespeaker.adapt.extract import load_model
+from stylespeaker.model import metrics as M
+from stylespeaker.reconstruction.face_model import load_face_model
+
+
+def three_errors(g: np.ndarray, p: np.ndarray, lips: np.ndarray) -> dict[str, float]:
+    """LVE, dynamic LVE and offset (mm) of a prediction ``p`` against the truth ``g``: (T, V, 3)
+    motion in mm, ``lips`` the vertex indices."""
+    return {"lve": M.lve(g, p, lips),
+            "dynamic": M.lve(g - g.mean(0), p - p.mean(0), lips),
+            "offset": float(np.linalg.norm(g.mean(0)[lips] - p.mean(0)[lips], axis=-1).max())}
+
+
+def scores(case: Any, styles: list[Any], lm: Any, lips: np.ndarray) -> dict[str, list[float]]:
+    """:func:`three_errors` of ``case`` animated with each of ``styles`` (index 0 = its own)."""
+    gt = (case.truth.vertices - case.truth.template) * 1000
+    out: dict[str, list[float]] = {"lve": [], "dynamic": [], "offset": []}
+    for st in styles:
+        pred = animate(case.speech, [st], lm, on_warning=lambda m: None)
+        T = min(pred.num_frames, gt.shape[0])
+        for k, v in three_errors(gt[:T], (pred.vertices[:T] - pred.template) * 1000,
+                                 lips).items():
+            out[k].append(v)
+    return out
+
+
+def run(checkpoint: str, lips: np.ndarray) -> dict[str, Any]:
+    lm = load_model(checkpoint, "cpu")
+    cases = [c for c in (split_clip(v, v.name, group_of(v.name), lm)
+                         for v in _bench.real_clips()) if c is not None]
+    quarter = max(1, len(cases) // 4)
+    per = {k: {"own": [], "other": [], "rank": []} for k in ("lve", "dynamic", "offset")}
+    rows = []
+    for c in cases:
+        s = scores(c, [c.style, *[o.style for o in cases if o is not c]], lm, lips)
+        row = {"clip": c.name}
+        for k, v in s.items():
+            rank = 1 + int(sum(x < v[0] for x in v[1:]))
+            per[k]["own"].append(v[0])
+            per[k]["other"].append(float(np.mean(v[1:])))
+            per[k]["rank"].append(rank)
+            row[k] = {"own": v[0], "other": float(np.mean(v[1:])), "rank": rank}
+        rows.append(row)
+    summ = {}
+    for k, d in per.items():
+        own, other = float(np.mean(d["own"])), float(np.mean(d["other"]))
+        summ[k] = {"own": own, "other": other, "below": 1 - own / other,
+                   "best_quarter": int(sum(r <= quarter for r in d["rank"]))}
+    return {"checkpoint": checkpoint, "clips": len(cases), "quarter_rank": quarter,
+            "summary": summ, "rows": rows}
+
+
+def markdown(res: dict[str, Any]) -> str:
+    lines = ["# How much of the real-clip style effect is the held mouth offset", "",
+             _bench.generated_by("benchmarks/style_offset_share.py", res["date"],
+                                 res["machine"]) + f"; {res['wall_s']:.0f} s.", "",
+             (__doc__ or "").split("\n\n", 2)[2].strip(), "",
+             "| checkpoint | LVE own / other (below), best quarter | dynamic LVE own / other "
+             "(below), best quarter | offset own / other (below), best quarter |",
+             "|---|---|---|---|"]
+    for r in res["runs"]:
+        cells = []
+        for k in ("lve", "dynamic", "offset"):
+            s = r["summary"][k]
+            cells.append(f"{s['own']:.2f} / {s['other']:.2f} ({100 * s['below']:.1f}%), "
+                         f"{s['best_quarter']}/{r['clips']}")
+        lines.append(f"| `{r['label']}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = _bench.parser(__doc__, out=_bench.DOCS)
+    ap.add_argument("--checkpoint", action="append", default=None,
+                    help="checkpoint folder (repeatable; default: the shipped model); "
+                         "LABEL=DIR names it in the table")
+    args = ap.parse_args()
+    _bench.set_threads(1)
+    lips = load_face_model().regions["lips"]
+    t0 = time.time()
+    runs = []
+    for spec in args.checkpoint or [""]:
+        label, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        ckpt = _bench.checkpoint_or_default(path or None)
+        r = run(ckpt, lips)
+        r["label"] = label or Path(ckpt).name
+        runs.append(r)
+    res = {"date": _bench.timestamp(), "machine": f"{_bench.machine_torch()}, 1 thread",
+           "runs": runs, "wall_s": time.time() - t0}
+    text = markdown(res)
+    _bench.write_report(args.out, "style_offset_share", text, res, indent=1, newline=False)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
