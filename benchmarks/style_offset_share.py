@@ -18,6 +18,10 @@ For each: the own style's margin below the mean of the other styles and the numb
 which the own style ranks in the best quarter. If the own style's advantage lives in *offset*
 and vanishes in *dynamic LVE*, the benchmark's per-clip bars reward copying the reference's
 held mouth pose, not its manner of moving.
+
+``--corpora DIR ...`` adds, for training corpora, how far apart their speakers' held lower-face
+offsets are (:func:`held_offsets`): the cue that the pseudo-speakers' ``--rest-range`` turns
+down (docs/corpus.md).
 """
 
 from __future__ import annotations
@@ -34,6 +38,41 @@ from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import load_model
 from stylespeaker.model import metrics as M
 from stylespeaker.reconstruction.face_model import load_face_model
+
+
+def held_offsets(corpus: str | Path) -> np.ndarray:
+    """(S, 3L) each training speaker's held lower-face offset (mm): its mean displacement from
+    its template over all its train frames, with the face model's identity + rigid span
+    removed (what ``style.invariant_offsets`` ignores), on the lower-face vertices."""
+    from stylespeaker.model.corpus import layout as L
+    from stylespeaker.model.corpus.pseudo_speakers import LOWER_REGIONS
+    from stylespeaker.model.offsets import split_basis
+
+    fm = load_face_model()
+    B = split_basis(fm).numpy()
+    low = np.unique(np.concatenate([fm.regions[r] for r in LOWER_REGIONS]))
+    d = Path(corpus)
+    meta = L.read_metadata(d / L.METADATA)
+    tpl = L.read_templates(d / L.TEMPLATES)
+    sums: dict[str, list[Any]] = {}
+    for uid in meta["splits"]["train"]:
+        s = meta["utterances"][uid]["subject"]
+        v = L.read_vertices(d / L.VERTICES_DIR / f"{uid}.npy") - tpl[s]
+        acc = sums.setdefault(s, [0.0, 0])
+        acc[0] = acc[0] + v.sum(0)
+        acc[1] += len(v)
+    out = []
+    for _, (tot, n) in sorted(sums.items()):
+        o = (np.asarray(tot, np.float64) / n).reshape(-1)
+        o = o - B @ (B.T @ o)
+        out.append(o.reshape(-1, 3)[low].reshape(-1) * 1000.0)
+    return np.array(out)
+
+
+def mean_pairwise(X: np.ndarray) -> float:
+    """Mean Euclidean distance over all ordered pairs of rows of ``X`` (n ≥ 2)."""
+    D = np.linalg.norm(X[:, None] - X[None], axis=-1)
+    return float(D.sum() / (len(X) * (len(X) - 1)))
 
 
 def three_errors(g: np.ndarray, p: np.ndarray, lips: np.ndarray) -> dict[str, float]:
@@ -98,6 +137,12 @@ def markdown(res: dict[str, Any]) -> str:
             cells.append(f"{s['own']:.2f} / {s['other']:.2f} ({100 * s['below']:.1f}%), "
                          f"{s['best_quarter']}/{r['clips']}")
         lines.append(f"| `{r['label']}` | " + " | ".join(cells) + " |")
+    if res.get("corpora"):
+        lines += ["", "Held lower-face offset between the training speakers of a corpus (mean "
+                  "pairwise distance, mm; `held_offsets`):", "",
+                  "| corpus | speakers | mean pairwise distance (mm) |", "|---|---:|---:|"]
+        lines += [f"| `{c['corpus']}` | {c['speakers']} | {c['mean_pairwise_mm']:.2f} |"
+                  for c in res["corpora"]]
     return "\n".join(lines) + "\n"
 
 
@@ -106,6 +151,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", action="append", default=None,
                     help="checkpoint folder (repeatable; default: the shipped model); "
                          "LABEL=DIR names it in the table")
+    ap.add_argument("--corpora", nargs="*", default=[],
+                    help="training corpora whose speakers' held offsets to compare")
     args = ap.parse_args()
     _bench.set_threads(1)
     lips = load_face_model().regions["lips"]
@@ -117,8 +164,13 @@ def main() -> None:
         r = run(ckpt, lips)
         r["label"] = label or Path(ckpt).name
         runs.append(r)
+    corpora = []
+    for c in args.corpora:
+        offs = held_offsets(c)
+        corpora.append({"corpus": Path(c).name, "speakers": len(offs),
+                        "mean_pairwise_mm": mean_pairwise(offs)})
     res = {"date": _bench.timestamp(), "machine": f"{_bench.machine_torch()}, 1 thread",
-           "runs": runs, "wall_s": time.time() - t0}
+           "runs": runs, "corpora": corpora, "wall_s": time.time() - t0}
     text = markdown(res)
     _bench.write_report(args.out, "style_offset_share", text, res, indent=1, newline=False)
     print(text)

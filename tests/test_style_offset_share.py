@@ -46,3 +46,8 @@ def test_a_motion_error_about_the_same_mean_is_no_offset():
     q = p.copy()
     q[:, 5] += 10.0
     assert so.three_errors(g, q, LIPS) == pytest.approx(e)
+
+
+def test_mean_pairwise():
+    X = np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 0.0]])
+    assert so.mean_pairwise(X) == pytest.approx((5 + 5 + 0) * 2 / 6)
