@@ -127,6 +127,8 @@ def markdown(res: dict[str, Any]) -> str:
              _bench.generated_by("benchmarks/style_offset_share.py", res["date"],
                                  res["machine"]) + f"; {res['wall_s']:.0f} s.", "",
              (__doc__ or "").split("\n\n", 2)[2].strip(), "",
+             "Without `--checkpoint` only the shipped model is scored; other rows are training "
+             "runs of docs/results/default.md (not shipped), named by their label.", "",
              "| checkpoint | LVE own / other (below), best quarter | dynamic LVE own / other "
              "(below), best quarter | offset own / other (below), best quarter |",
              "|---|---|---|---|"]
