@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "style_offset_share.py"
-sys.path.insert(0, str(_PATH.parent))
-_spec = importlib.util.spec_from_file_location("style_offset_share", _PATH)
-assert _spec is not None and _spec.loader is not None
-so = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = so
-_spec.loader.exec_module(so)
+# the benchmark scripts import each other by module name from their own folder
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import style_offset_share as so  # noqa: E402
 
 LIPS = np.arange(4)
 
