@@ -299,3 +299,9 @@ def test_rest_range_errors(tmp_path, fm):
                                  "--rest-range", "0", "1", "-q"])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "e" / L.METADATA).read_text())["ranges"]["rest"] == [0, 1]
+    # a point range above 0 is a partial rest too (every speaker the same ρ)
+    pt = P.corpus_pseudo_speakers(src, tmp_path / "f", speakers=2, train_per_speaker=2,
+                                  val_per_speaker=0, ranges=P.PseudoRanges(rest=(0.5, 0.5)))
+    pm = json.loads((pt / L.METADATA).read_text())
+    assert pm["transform"].startswith("motion' = ρr + S")
+    assert {s["style"]["rest"] for s in pm["speakers"].values()} == {0.5}

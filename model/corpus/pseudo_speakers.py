@@ -80,8 +80,8 @@ class PseudoRanges:
     asymmetry: float = 0.25
     smoothing: tuple[float, float] = (0.0, 1.5)
     rest: tuple[float, float] = (0.0, 0.0)
-    """ρ of :class:`PseudoStyle`, uniform; drawn only when the range is not a point, after a
-    speaker's other factors, so that a point range leaves every other draw as it was."""
+    """ρ of :class:`PseudoStyle`, uniform; drawn only when the range is not a point, and after
+    (or apart from) every other factor, so that the manners are those of the default ranges."""
 
 
 def draw_styles(n: int, rng: np.random.Generator,
@@ -280,7 +280,8 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
         L.write_faces(tmp, fm.faces, fm.arrays.template)
         L.write_json(tmp / L.METADATA, _metadata(
             src, meta, seed, ranges, has_phones, dict(zip(names, styles, strict=True)), subject,
-            splits, utterances, keep_rest, partial=hi > lo))
+            splits, utterances, keep_rest,
+            partial=not keep_rest and any(st.rest > 0 for st in styles)))
     return out
 
 
