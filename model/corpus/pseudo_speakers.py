@@ -229,12 +229,6 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
     meta = L.read_metadata(src / L.METADATA)
     if speakers < 1 or train_per_speaker < 1 or val_per_speaker < 0:
         raise InputError(src, "speakers and train_per_speaker must be >= 1")
-    lo, hi = ranges.rest
-    if not 0.0 <= lo <= hi <= 1.0:
-        raise InputError(src, f"rest range ({lo:g}, {hi:g}) must satisfy 0 <= lo <= hi <= 1")
-    if keep_rest and (lo, hi) != (0.0, 0.0):
-        raise InputError(src, "keep_rest and a rest range exclude each other (keep_rest = "
-                              "a rest of 1 for every speaker)")
     subjects = sorted({u["subject"] for u in meta["utterances"].values()})
     if len(subjects) != 1:
         raise InputError(src / L.METADATA, f"needs a one-speaker corpus, has {len(subjects)} "
@@ -248,10 +242,7 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
     template = L.read_templates(src / L.TEMPLATES)[subject].astype(np.float64)
     lower, upper = region_masks(fm)
     rng = np.random.default_rng(seed)
-    # ρ from a generator of its own: the manners and sentence subsets stay the default's
-    styles = draw_styles(speakers, rng, ranges, rest_rng=np.random.default_rng([seed, 1]))
-    if keep_rest:
-        styles = [replace(st, rest=1.0) for st in styles]
+    styles = _corpus_styles(src, speakers, rng, seed, ranges, keep_rest)
     r = source_rest(src, meta, template) if any(st.rest > 0 for st in styles) else None
     pools = {s: sorted(meta["splits"].get(s, [])) for s in ("train", "val")}
     want = {"train": train_per_speaker, "val": val_per_speaker}
@@ -283,6 +274,20 @@ def corpus_pseudo_speakers(source: str | os.PathLike[str], outdir: str | os.Path
             splits, utterances, keep_rest,
             partial=not keep_rest and any(st.rest > 0 for st in styles)))
     return out
+
+
+def _corpus_styles(src: Path, speakers: int, rng: np.random.Generator, seed: int,
+                   ranges: PseudoRanges, keep_rest: bool) -> list[PseudoStyle]:
+    """The corpus's styles: ``ranges`` checked, ρ from a generator of its own (so the manners
+    and sentence subsets stay the default's), ρ 1 for all with ``keep_rest``."""
+    lo, hi = ranges.rest
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise InputError(src, f"rest range ({lo:g}, {hi:g}) must satisfy 0 <= lo <= hi <= 1")
+    if keep_rest and (lo, hi) != (0.0, 0.0):
+        raise InputError(src, "keep_rest and a rest range exclude each other (keep_rest = "
+                              "a rest of 1 for every speaker)")
+    styles = draw_styles(speakers, rng, ranges, rest_rng=np.random.default_rng([seed, 1]))
+    return [replace(st, rest=1.0) for st in styles] if keep_rest else styles
 
 
 def _write_utterance(src: Path, tmp: Path, meta: dict[str, Any], uid: str, name: str,
