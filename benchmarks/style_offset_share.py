@@ -14,6 +14,11 @@ same references) three ways:
   (prediction and truth alike), so only the motion about the held pose counts;
 - *offset*: max over lip vertices of the distance between the two per-vertex means (mm).
 
+- *with held-offset transfer*: LVE after adding to each style's animation that style's held
+  correction (:func:`held_correction`: the reference's mean pose minus the model's mean pose
+  for the reference's own speech in that style; parameter-free, uses the reference's audio),
+  a test of carrying the held pose by a path of its own.
+
 For each: the own style's margin below the mean of the other styles and the number of clips on
 which the own style ranks in the best quarter. If the own style's advantage lives in *offset*
 and vanishes in *dynamic LVE*, the benchmark's per-clip bars reward copying the reference's
@@ -83,34 +88,60 @@ def three_errors(g: np.ndarray, p: np.ndarray, lips: np.ndarray) -> dict[str, fl
             "offset": float(np.linalg.norm(g.mean(0)[lips] - p.mean(0)[lips], axis=-1).max())}
 
 
-def scores(case: Any, styles: list[Any], lm: Any, lips: np.ndarray) -> dict[str, list[float]]:
-    """:func:`three_errors` of ``case`` animated with each of ``styles`` (index 0 = its own)."""
+def scores(case: Any, styles: list[Any], lm: Any, lips: np.ndarray,
+           held: list[np.ndarray] | None = None) -> dict[str, list[float]]:
+    """:func:`three_errors` of ``case`` animated with each of ``styles`` (index 0 = its own);
+    with ``held`` (one (V, 3) offset in metres per style, :func:`held_correction`) also
+    ``transfer``: the LVE of the animation plus that style's held correction."""
     gt = (case.truth.vertices - case.truth.template) * 1000
-    out: dict[str, list[float]] = {"lve": [], "dynamic": [], "offset": []}
-    for st in styles:
+    keys = ("lve", "dynamic", "offset") + (("transfer",) if held is not None else ())
+    out: dict[str, list[float]] = {k: [] for k in keys}
+    for j, st in enumerate(styles):
         pred = animate(case.speech, [st], lm, on_warning=lambda m: None)
         T = min(pred.num_frames, gt.shape[0])
-        for k, v in three_errors(gt[:T], (pred.vertices[:T] - pred.template) * 1000,
-                                 lips).items():
+        p = (pred.vertices[:T] - pred.template) * 1000
+        for k, v in three_errors(gt[:T], p, lips).items():
             out[k].append(v)
+        if held is not None:
+            out["transfer"].append(M.lve(gt[:T], p + held[j] * 1000, lips))
     return out
+
+
+def held_correction(ref_case: Any, style: Any, lm: Any) -> np.ndarray:
+    """(V, 3) metres: the reference's mean pose minus the model's mean pose when it animates
+    the reference's own speech with the reference's style — what the style did not carry of
+    where this person holds the face. Parameter-free; needs the reference's audio.
+
+    ``ref_case``: the clip split the other way round (its scored half = the reference half)."""
+    pred = animate(ref_case.speech, [style], lm, on_warning=lambda m: None)
+    truth = ref_case.truth
+    T = min(pred.num_frames, truth.num_frames)
+    return ((truth.vertices[:T] - truth.template).mean(0)
+            - (pred.vertices[:T] - pred.template).mean(0))
 
 
 def run(checkpoint: str, lips: np.ndarray) -> dict[str, Any]:
     lm = load_model(checkpoint, "cpu")
-    cases = [c for c in (split_clip(v, v.name, group_of(v.name), lm)
-                         for v in _bench.real_clips()) if c is not None]
+    clips = [v for v in _bench.real_clips()]
+    pairs = [(split_clip(v, v.name, group_of(v.name), lm),
+              split_clip(v, v.name, group_of(v.name), lm, swap=True)) for v in clips]
+    pairs = [(c, r) for c, r in pairs if c is not None and r is not None]
+    cases = [c for c, _ in pairs]
+    held = {c.name: held_correction(r, c.style, lm) for c, r in pairs}
     quarter = max(1, len(cases) // 4)
-    per = {k: {"own": [], "other": [], "rank": []} for k in ("lve", "dynamic", "offset")}
+    per: dict[str, dict[str, list[Any]]] = {}
     rows = []
     for c in cases:
-        s = scores(c, [c.style, *[o.style for o in cases if o is not c]], lm, lips)
+        others = [o for o in cases if o is not c]
+        s = scores(c, [c.style, *[o.style for o in others]], lm, lips,
+                   [held[c.name], *[held[o.name] for o in others]])
         row = {"clip": c.name}
         for k, v in s.items():
             rank = 1 + int(sum(x < v[0] for x in v[1:]))
-            per[k]["own"].append(v[0])
-            per[k]["other"].append(float(np.mean(v[1:])))
-            per[k]["rank"].append(rank)
+            d = per.setdefault(k, {"own": [], "other": [], "rank": []})
+            d["own"].append(v[0])
+            d["other"].append(float(np.mean(v[1:])))
+            d["rank"].append(rank)
             row[k] = {"own": v[0], "other": float(np.mean(v[1:])), "rank": rank}
         rows.append(row)
     summ = {}
@@ -130,11 +161,12 @@ def markdown(res: dict[str, Any]) -> str:
              "Without `--checkpoint` only the shipped model is scored; other rows are training "
              "runs of docs/results/default.md (not shipped), named by their label.", "",
              "| checkpoint | LVE own / other (below), best quarter | dynamic LVE own / other "
-             "(below), best quarter | offset own / other (below), best quarter |",
-             "|---|---|---|---|"]
+             "(below), best quarter | offset own / other (below), best quarter | LVE with "
+             "held-offset transfer own / other (below), best quarter |",
+             "|---|---|---|---|---|"]
     for r in res["runs"]:
         cells = []
-        for k in ("lve", "dynamic", "offset"):
+        for k in ("lve", "dynamic", "offset", "transfer"):
             s = r["summary"][k]
             cells.append(f"{s['own']:.2f} / {s['other']:.2f} ({100 * s['below']:.1f}%), "
                          f"{s['best_quarter']}/{r['clips']}")

@@ -46,3 +46,15 @@ def test_a_motion_error_about_the_same_mean_is_no_offset():
 def test_mean_pairwise():
     X = np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 0.0]])
     assert so.mean_pairwise(X) == pytest.approx((5 + 5 + 0) * 2 / 6)
+
+
+def test_held_correction_is_the_pose_the_style_did_not_carry(monkeypatch):
+    from types import SimpleNamespace
+
+    tpl = np.zeros((6, 3))
+    truth_m = _motion(40) + 0.002                  # the person holds the face 2 mm off
+    pred_m = _motion(45, seed=1)                   # the model, longer: cut to the truth's T
+    seq = lambda m: SimpleNamespace(vertices=tpl + m, template=tpl, num_frames=len(m))  # noqa: E731
+    monkeypatch.setattr(so, "animate", lambda speech, styles, lm, on_warning: seq(pred_m))
+    h = so.held_correction(SimpleNamespace(speech=None, truth=seq(truth_m)), None, None)
+    np.testing.assert_allclose(h, truth_m.mean(0) - pred_m[:40].mean(0))
