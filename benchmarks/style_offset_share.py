@@ -7,13 +7,12 @@ against the front end's reconstruction of it: lip vertex error (LVE, mm) with th
 (from the first half) and with the other clips' styles. Its lips differ from the truth in two
 ways: where they are on average over the half (the held offset; a per-vertex mean over frames)
 and how they move about that mean. This scores the same cases (the same clips, in sync, the
-same references) three ways:
+same references) four ways:
 
 - *LVE*: as the benchmark (max over lip vertices of the per-frame error, mean over frames);
 - *dynamic LVE*: the same after removing each sequence's own per-vertex mean over its frames
   (prediction and truth alike), so only the motion about the held pose counts;
-- *offset*: max over lip vertices of the distance between the two per-vertex means (mm).
-
+- *offset*: max over lip vertices of the distance between the two per-vertex means (mm);
 - *with held-offset transfer*: LVE after adding to each style's animation that style's held
   correction (:func:`held_correction`: the reference's mean pose minus the model's mean pose
   for the reference's own speech in that style; parameter-free, uses the reference's audio),
@@ -37,7 +36,7 @@ from typing import Any
 
 import _bench
 import numpy as np
-from real_media_check import group_of, split_clip
+from real_media_check import group_of, pairwise, split_clip
 
 from stylespeaker.adapt.animate import animate
 from stylespeaker.adapt.extract import load_model
@@ -74,12 +73,6 @@ def held_offsets(corpus: str | Path) -> np.ndarray:
     return np.array(out)
 
 
-def mean_pairwise(X: np.ndarray) -> float:
-    """Mean Euclidean distance over all ordered pairs of rows of ``X`` (n ≥ 2)."""
-    D = np.linalg.norm(X[:, None] - X[None], axis=-1)
-    return float(D.sum() / (len(X) * (len(X) - 1)))
-
-
 def three_errors(g: np.ndarray, p: np.ndarray, lips: np.ndarray) -> dict[str, float]:
     """LVE, dynamic LVE and offset (mm) of a prediction ``p`` against the truth ``g``: (T, V, 3)
     motion in mm, ``lips`` the vertex indices."""
@@ -89,21 +82,19 @@ def three_errors(g: np.ndarray, p: np.ndarray, lips: np.ndarray) -> dict[str, fl
 
 
 def scores(case: Any, styles: list[Any], lm: Any, lips: np.ndarray,
-           held: list[np.ndarray] | None = None) -> dict[str, list[float]]:
-    """:func:`three_errors` of ``case`` animated with each of ``styles`` (index 0 = its own);
-    with ``held`` (one (V, 3) offset in metres per style, :func:`held_correction`) also
-    ``transfer``: the LVE of the animation plus that style's held correction."""
+           held: list[np.ndarray]) -> dict[str, list[float]]:
+    """:func:`three_errors` of ``case`` animated with each of ``styles`` (index 0 = its own),
+    and ``transfer``: the LVE of the animation plus that style's held correction (``held``:
+    one (V, 3) offset in metres per style, :func:`held_correction`)."""
     gt = (case.truth.vertices - case.truth.template) * 1000
-    keys = ("lve", "dynamic", "offset") + (("transfer",) if held is not None else ())
-    out: dict[str, list[float]] = {k: [] for k in keys}
+    out: dict[str, list[float]] = {k: [] for k in ("lve", "dynamic", "offset", "transfer")}
     for j, st in enumerate(styles):
         pred = animate(case.speech, [st], lm, on_warning=lambda m: None)
         T = min(pred.num_frames, gt.shape[0])
         p = (pred.vertices[:T] - pred.template) * 1000
         for k, v in three_errors(gt[:T], p, lips).items():
             out[k].append(v)
-        if held is not None:
-            out["transfer"].append(M.lve(gt[:T], p + held[j] * 1000, lips))
+        out["transfer"].append(M.lve(gt[:T], p + held[j] * 1000, lips))
     return out
 
 
@@ -122,9 +113,9 @@ def held_correction(ref_case: Any, style: Any, lm: Any) -> np.ndarray:
 
 def run(checkpoint: str, lips: np.ndarray) -> dict[str, Any]:
     lm = load_model(checkpoint, "cpu")
-    clips = [v for v in _bench.real_clips()]
     pairs = [(split_clip(v, v.name, group_of(v.name), lm),
-              split_clip(v, v.name, group_of(v.name), lm, swap=True)) for v in clips]
+              split_clip(v, v.name, group_of(v.name), lm, swap=True))
+             for v in _bench.real_clips()]
     pairs = [(c, r) for c, r in pairs if c is not None and r is not None]
     cases = [c for c, _ in pairs]
     held = {c.name: held_correction(r, c.style, lm) for c, r in pairs}
@@ -202,7 +193,7 @@ def main() -> None:
     for c in args.corpora:
         offs = held_offsets(c)
         corpora.append({"corpus": Path(c).name, "speakers": len(offs),
-                        "mean_pairwise_mm": mean_pairwise(offs)})
+                        "mean_pairwise_mm": pairwise(offs)})
     res = {"date": _bench.timestamp(), "machine": f"{_bench.machine_torch()}, 1 thread",
            "runs": runs, "corpora": corpora, "wall_s": time.time() - t0}
     text = markdown(res)

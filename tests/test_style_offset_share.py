@@ -43,9 +43,9 @@ def test_a_motion_error_about_the_same_mean_is_no_offset():
     assert so.three_errors(g, q, LIPS) == pytest.approx(e)
 
 
-def test_mean_pairwise():
+def test_pairwise_is_the_mean_distance_over_pairs():
     X = np.array([[0.0, 0.0], [3.0, 4.0], [0.0, 0.0]])
-    assert so.mean_pairwise(X) == pytest.approx((5 + 5 + 0) * 2 / 6)
+    assert so.pairwise(X) == pytest.approx((5 + 5 + 0) * 2 / 6)
 
 
 def test_held_correction_is_the_pose_the_style_did_not_carry(monkeypatch):
