@@ -70,17 +70,24 @@ def gap(v: np.ndarray) -> np.ndarray:
     return v[:, 13, 1] - v[:, 14, 1]
 
 
-def loudness_r(speech: Audio, gap_gt: np.ndarray, fps: float) -> float:
-    """Pearson r of the speech's RMS loudness (40 ms windows at the frame times, dB) with the
-    pseudo ground truth's inner-lip gap."""
-    x, sr = speech.samples.astype(np.float64), speech.sample_rate
+def loudness_db(samples: np.ndarray, sr: int, frames: int, fps: float,
+                t0: float = 0.0) -> np.ndarray:
+    """(frames,) RMS loudness (dB) of ``samples`` in 40 ms windows centred at the frame times
+    ``t0 + t / fps`` (s); −100 where a window falls outside the samples."""
+    x = samples.astype(np.float64)
     half = int(0.02 * sr)
     env = []
-    for t in range(len(gap_gt)):
-        c = int(round(t / fps * sr))
+    for t in range(frames):
+        c = int(round((t0 + t / fps) * sr))
         w = x[max(0, c - half): c + half]
         env.append(10 * np.log10(np.mean(w ** 2) + 1e-10) if len(w) else -100.0)
-    env = np.asarray(env)
+    return np.asarray(env)
+
+
+def loudness_r(speech: Audio, gap_gt: np.ndarray, fps: float) -> float:
+    """Pearson r of the speech's RMS loudness (:func:`loudness_db`) with the pseudo ground
+    truth's inner-lip gap."""
+    env = loudness_db(speech.samples, speech.sample_rate, len(gap_gt), fps)
     if env.std() == 0 or gap_gt.std() == 0:
         return float("nan")
     return float(np.corrcoef(env, gap_gt)[0, 1])
