@@ -163,6 +163,7 @@ def summarise(per_clip: list[dict[str, list[tuple[float, float]]]], quarter: int
 
 
 def run(checkpoint: str, lips: np.ndarray, lower: np.ndarray) -> dict[str, Any]:
+    """Both parts of the page for ``checkpoint`` on every real clip long enough to split."""
     lm = load_model(checkpoint, "cpu")
     pairs = [(v, split_clip(v, v.name, group_of(v.name), lm)) for v in _bench.real_clips()]
     pairs = [(v, c) for v, c in pairs if c is not None]
@@ -234,8 +235,8 @@ def markdown(res: dict[str, Any]) -> str:
               "lower the own style's LVE: " + (", ".join(better) if better else "none") + ".",
               "",
               "## Transfer", "",
-              "| row | own / other LVE (mm) | own below other | best quarter | gap change at "
-              "closures (mm) |", "|---|---|---:|---:|---:|"]
+              "| row | own / other LVE (mm) | own below other | best quarter | own style's gap "
+              "change at its closures (mm) |", "|---|---|---:|---:|---:|"]
     for name, s in res["transfer"].items():
         lines.append(f"| {name} | {s['own_lve_mm']:.3f} / {s['other_lve_mm']:.3f} | "
                      f"{100 * s['below']:.1f}% | {s['best_quarter']}/{res['clips']} | "
