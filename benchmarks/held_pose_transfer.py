@@ -17,7 +17,9 @@ the *closed*-mouth frames (the fifth of the half with the smallest inner-lip gap
 *silent* frames (audio loudness ``SILENCE_DB`` dB or more below the half's loudest 40 ms).
 Beside it the checkpoint's own error on the same measure: the distance between its animation's
 mean pose (own style) and the scored half's. Where copying the reference's pose misses by more
-than the model already does, no copy of it can help.
+than the model already does, no copy of it can help. For scale: the same distance between the
+reference halves of two different clips, and both distances over the held-out sentences of one
+person (grid_s1), where the person cannot make the difference.
 
 **Transfer**: each style's animation plus λ × (the held pose of that style's reference − the
 same kind of held pose of the animation itself), on the lower face (the pseudo-speakers' smooth
@@ -41,6 +43,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _bench, also when loaded by path
 import _bench
+from lipsync_check import grid_s1_validation_ids
 from real_media_check import clip_inputs, clip_offset, gap, group_of, loudness_db, split_clip
 
 from stylespeaker.adapt.animate import animate
@@ -177,7 +180,25 @@ def run(checkpoint: str, lips: np.ndarray, lower: np.ndarray) -> dict[str, Any]:
     quarter = max(1, len(pairs) // 4)
     return {"checkpoint": checkpoint, "clips": len(pairs), "quarter_rank": quarter,
             "drift": drift, "transfer": summarise(per_clip, quarter),
-            "between_clips_mm": between_clips([c.reference for _, c in pairs], lips)}
+            "between_clips_mm": between_clips([c.reference for _, c in pairs], lips),
+            "one_person": one_person([_bench.GRID_S1 / "video" / f"{cid}.mpg"
+                                      for cid in grid_s1_validation_ids()], lips)}
+
+
+def one_person(videos: list[Path], lips: np.ndarray) -> dict[str, Any]:
+    """The same two distances for many sentences of ONE person (the held-out grid_s1
+    sentences, never trained on): the halves of each clip (mean over clips) and the first
+    halves of different clips (mean over pairs), mm, all frames. Against the real clips' it
+    tells how much of the between-clip distance is the person."""
+    halves = []
+    for v in videos:
+        seq = clip_inputs(v)[0]
+        m, h = seq.vertices - seq.template, seq.num_frames // 2
+        halves.append((m[:h], m[h:]))
+    return {"clips": len(halves),
+            "within_mm": float(np.mean([1000 * lip_distance(a.mean(0), b.mean(0), lips)
+                                        for a, b in halves])),
+            "between_mm": between_clips([a for a, _ in halves], lips)}
 
 
 def between_clips(references: list[np.ndarray], lips: np.ndarray) -> float:
@@ -224,16 +245,18 @@ def markdown(res: dict[str, Any]) -> str:
                  f"{mean_of(rows, 'closed_drift_mm'):.2f} | "
                  f"{mean_of(rows, 'silent_drift_mm'):.2f} | "
                  f"{mean_of(rows, 'model_offset_mm'):.2f} |")
-    tr = res["transfer"]
+    tr, op = res["transfer"], res["one_person"]
     better = [k for k, v in tr.items() if k not in ("none", "oracle")
               and v["own_lve_mm"] < tr["none"]["own_lve_mm"]]
     lines += ["", f"On the same measure the reference halves of two different clips lie "
               f"{res['between_clips_mm']:.2f} mm apart (mean over pairs; each clip's motion "
               "about its own template). Copying a reference half's mean pose misses its own "
               f"scored half by {mean_of(rows, 'mean_drift_mm'):.2f} mm on average, the model's "
-              f"own style by {mean_of(rows, 'model_offset_mm'):.2f} mm. Transfer rows that "
-              "lower the own style's LVE: " + (", ".join(better) if better else "none") + ".",
-              "",
+              f"own style by {mean_of(rows, 'model_offset_mm'):.2f} mm. One person's "
+              f"sentences for comparison ({op['clips']} held-out GRID s1 sentences, all "
+              f"frames): the halves of a sentence {op['within_mm']:.2f} mm apart, the first "
+              f"halves of two sentences {op['between_mm']:.2f} mm. Transfer rows that lower "
+              "the own style's LVE: " + (", ".join(better) if better else "none") + ".", "",
               "## Transfer", "",
               "| row | own / other LVE (mm) | own below other | best quarter | own style's gap "
               "change at its closures (mm) |", "|---|---|---:|---:|---:|"]

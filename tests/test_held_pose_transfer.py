@@ -107,3 +107,20 @@ def test_loudness_r_is_the_correlation_of_the_envelope():
     speech = rm.Audio(samples=x, sample_rate=sr, source="t")
     env = rm.loudness_db(x, sr, 25, fps)
     assert rm.loudness_r(speech, g, fps) == pytest.approx(np.corrcoef(env, g)[0, 1])
+
+
+def test_one_person_measures_halves_and_first_halves(monkeypatch):
+    class Seq:
+        def __init__(self, shift_second: float, shift_all: float) -> None:
+            self.num_frames = 10
+            self.template = np.zeros((V, 3))
+            self.vertices = np.zeros((10, V, 3))
+            self.vertices[:, 12, 1] = shift_all
+            self.vertices[5:, 12, 1] += shift_second
+
+    seqs = {"a": Seq(0.003, 0.0), "b": Seq(0.001, 0.002)}
+    monkeypatch.setattr(hp, "clip_inputs", lambda v: (seqs[v.stem],))
+    out = hp.one_person([Path("a.mpg"), Path("b.mpg")], LIPS)
+    assert out["clips"] == 2
+    assert out["within_mm"] == pytest.approx((3 + 1) / 2)
+    assert out["between_mm"] == pytest.approx(2.0)
