@@ -81,7 +81,8 @@ def held_pose(motion: np.ndarray, frames: np.ndarray) -> np.ndarray | None:
 
 
 def lip_distance(a: np.ndarray, b: np.ndarray, lips: np.ndarray) -> float:
-    """Largest distance over the ``lips`` vertices between two (V, 3) poses."""
+    """Largest distance over the ``lips`` vertices between two (V, 3) poses, in their units
+    (callers pass metres and scale by 1000 for mm)."""
     return float(np.linalg.norm(a[lips] - b[lips], axis=-1).max())
 
 
@@ -126,33 +127,38 @@ def drift_row(video: Path, case: Any, lips: np.ndarray, ref_sets: dict[str, np.n
 
 
 def score_case(case: Any, refs: list[tuple[Any, dict[str, np.ndarray]]], lm: Any,
-               lips: np.ndarray, lower: np.ndarray) -> dict[str, list[tuple[float, float]]]:
-    """(LVE mm, mean gap change mm on the animation's closed frames) per transfer row, for
-    ``case`` animated with each reference's style (index 0 = its own)."""
+               lips: np.ndarray, lower: np.ndarray
+               ) -> dict[str, list[tuple[float, float, bool]]]:
+    """(LVE mm, mean gap change mm on the animation's closed frames, whether a transfer was
+    made) per transfer row, for ``case`` animated with each reference's style (index 0 = its
+    own). A style whose held pose has too few frames stays untransferred in its row."""
     truth = case.truth.vertices - case.truth.template
     sp = case.speech
-    out: dict[str, list[tuple[float, float]]] = {}
+    out: dict[str, list[tuple[float, float, bool]]] = {}
     for ref, sets in refs:
         pred = animate(sp, [ref.style], lm, on_warning=lambda m: None)
         T = min(pred.num_frames, len(truth))
         p, g = pred.vertices[:T] - pred.template, truth[:T]
         own = frame_sets(p, loudness_db(sp.samples, sp.sample_rate, T, pred.fps))
         closed = own["closed"]
-        rows = {"none": p, "oracle": transferred(p, g.mean(0), p.mean(0), 1.0, lower)}
+        rows = {"none": (p, False),
+                "oracle": (transferred(p, g.mean(0), p.mean(0), 1.0, lower), True)}
         for k in KINDS:
             a, b = held_pose(ref.reference, sets[k]), held_pose(p, own[k])
             for lam in LAMBDAS:
-                rows[f"{k} × {lam:g}"] = transferred(p, a, b, lam, lower)
-        for name, q in rows.items():
+                rows[f"{k} × {lam:g}"] = (transferred(p, a, b, lam, lower),
+                                          a is not None and b is not None)
+        for name, (q, made) in rows.items():
             shift = float((gap(q)[closed] - gap(p)[closed]).mean()) * 1000
-            out.setdefault(name, []).append((M.lve(g * 1000, q * 1000, lips), shift))
+            out.setdefault(name, []).append((M.lve(g * 1000, q * 1000, lips), shift, made))
     return out
 
 
-def summarise(per_clip: list[dict[str, list[tuple[float, float]]]], quarter: int
+def summarise(per_clip: list[dict[str, list[tuple[float, float, bool]]]], quarter: int
               ) -> dict[str, dict[str, Any]]:
     """Per transfer row: own / other LVE (means over clips), margin, best-quarter count, the
-    own style's mean closed-frame gap change."""
+    own style's mean closed-frame gap change, and how many (clip, style) pairs were
+    transferred of all."""
     out = {}
     for name in per_clip[0]:
         own = np.array([c[name][0][0] for c in per_clip])
@@ -161,7 +167,9 @@ def summarise(per_clip: list[dict[str, list[tuple[float, float]]]], quarter: int
         out[name] = {"own_lve_mm": float(own.mean()), "other_lve_mm": float(other.mean()),
                      "below": float(1 - own.mean() / other.mean()),
                      "best_quarter": int(sum(r <= quarter for r in ranks)), "ranks": ranks,
-                     "gap_change_closed_mm": float(np.mean([c[name][0][1] for c in per_clip]))}
+                     "gap_change_closed_mm": float(np.mean([c[name][0][1] for c in per_clip])),
+                     "transferred": int(sum(x[2] for c in per_clip for x in c[name])),
+                     "pairs": int(sum(len(c[name]) for c in per_clip))}
     return out
 
 
@@ -219,11 +227,13 @@ def model_offset(case: Any, lm: Any, lips: np.ndarray) -> float:
 
 
 def mean_of(rows: list[dict[str, Any]], key: str) -> float:
+    """Mean of ``key`` over the rows that have it (NaN if none)."""
     vals = [r[key] for r in rows if r[key] is not None]
     return float(np.mean(vals)) if vals else float("nan")
 
 
 def markdown(res: dict[str, Any]) -> str:
+    """The page of :func:`run`'s result (with date, machine and wall time added)."""
     f = lambda x: "–" if x is None else f"{x:.2f}"   # noqa: E731
     lines = ["# Can a reference's held mouth pose travel by a path of its own?", "",
              _bench.generated_by("benchmarks/held_pose_transfer.py", res["date"],
@@ -259,11 +269,12 @@ def markdown(res: dict[str, Any]) -> str:
               "the own style's LVE: " + (", ".join(better) if better else "none") + ".", "",
               "## Transfer", "",
               "| row | own / other LVE (mm) | own below other | best quarter | own style's gap "
-              "change at its closures (mm) |", "|---|---|---:|---:|---:|"]
+              "change at its closures (mm) | (clip, style) pairs transferred |",
+              "|---|---|---:|---:|---:|---:|"]
     for name, s in res["transfer"].items():
         lines.append(f"| {name} | {s['own_lve_mm']:.3f} / {s['other_lve_mm']:.3f} | "
                      f"{100 * s['below']:.1f}% | {s['best_quarter']}/{res['clips']} | "
-                     f"{s['gap_change_closed_mm']:+.2f} |")
+                     f"{s['gap_change_closed_mm']:+.2f} | {s['transferred']} of {s['pairs']} |")
     return "\n".join(lines) + "\n"
 
 

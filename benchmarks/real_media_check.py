@@ -73,13 +73,15 @@ def gap(v: np.ndarray) -> np.ndarray:
 def loudness_db(samples: np.ndarray, sr: int, frames: int, fps: float,
                 t0: float = 0.0) -> np.ndarray:
     """(frames,) RMS loudness (dB) of ``samples`` in 40 ms windows centred at the frame times
-    ``t0 + t / fps`` (s); −100 where a window falls outside the samples."""
+    ``t0 + t / fps`` (s; a negative ``t0`` puts the first windows before the samples); −100
+    where a window falls wholly outside the samples."""
     x = samples.astype(np.float64)
     half = int(0.02 * sr)
     env = []
     for t in range(frames):
         c = int(round((t0 + t / fps) * sr))
-        w = x[max(0, c - half): c + half]
+        # a window ending before sample 0 is empty (a negative stop would count from the end)
+        w = x[max(0, c - half): c + half] if c + half > 0 else x[:0]
         env.append(10 * np.log10(np.mean(w ** 2) + 1e-10) if len(w) else -100.0)
     return np.asarray(env)
 

@@ -55,11 +55,12 @@ def meets(rec: dict[str, Any], bars: dict[str, Any]) -> dict[str, bool]:
 
 
 def markdown(recs: list[dict[str, Any]], bars: dict[str, Any]) -> str:
+    """The page: the docstring's explanation, the figure and one row per recipe."""
     ok = lambda b: "met" if b else "**not met**"   # noqa: E731
     lines = ["# Spread against rank: every training run of issue 13", "",
              _bench.generated_by("benchmarks/style_tradeoff_figure.py") + " from "
              "[style_runs.json](style_runs.json) (the rows of [default.md](default.md) it "
-             "names).", "", (__doc__ or "").split("\n\n", 2)[1].strip(), "",
+             "names).", "", (__doc__ or "").split("\n\n", 2)[2].strip(), "",
              "![spread against best quarter](../images/style_tradeoff.png)", "",
              "| recipe | seeds | own below other | best quarter (of 12) | spread | fewest "
              "rendered speakers won (of 16) | all three real-clip bars |",
@@ -76,6 +77,8 @@ def markdown(recs: list[dict[str, Any]], bars: dict[str, Any]) -> str:
 
 def figure(runs: list[dict[str, Any]], recs: list[dict[str, Any]], bars: dict[str, Any],
            png: Path) -> None:
+    """Each seed (dot) and each recipe's seed mean (diamond) on spread (x, %) against
+    best-quarter clips (y), the corner meeting both bars shaded; written to ``png``."""
     import matplotlib
 
     matplotlib.use("Agg")

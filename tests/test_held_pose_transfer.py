@@ -76,8 +76,11 @@ def test_between_clips_is_the_mean_over_pairs_in_mm():
 
 def test_summarise_ranks_the_own_style_among_the_references():
     # two clips, four references each; (LVE, gap change); index 0 = the own style
-    clip_a = {"none": [(1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (0.5, 0.0)]}   # own rank 2
-    clip_b = {"none": [(4.0, 0.2), (1.0, 0.0), (2.0, 0.0), (3.0, 0.0)]}   # own rank 4
+    # (LVE, gap change, transferred)
+    clip_a = {"none": [(1.0, 0.0, True), (2.0, 0.0, False), (3.0, 0.0, True),
+                       (0.5, 0.0, True)]}                                  # own rank 2
+    clip_b = {"none": [(4.0, 0.2, False), (1.0, 0.0, False), (2.0, 0.0, True),
+                       (3.0, 0.0, True)]}                                  # own rank 4
     s = hp.summarise([clip_a, clip_b], quarter=2)["none"]
     assert s["ranks"] == [2, 4]
     assert s["best_quarter"] == 1
@@ -85,6 +88,7 @@ def test_summarise_ranks_the_own_style_among_the_references():
     assert s["other_lve_mm"] == pytest.approx((11 / 6 + 2.0) / 2)
     assert s["below"] == pytest.approx(1 - 2.5 / ((11 / 6 + 2.0) / 2))
     assert s["gap_change_closed_mm"] == pytest.approx(0.1)
+    assert (s["transferred"], s["pairs"]) == (5, 8)
 
 
 def test_loudness_db_follows_the_frame_times():
@@ -97,6 +101,19 @@ def test_loudness_db_follows_the_frame_times():
     shifted = rm.loudness_db(x, sr, 25, fps, t0=0.5)      # starts where the tone ends
     assert shifted[5] < -90
     assert rm.loudness_db(x, sr, 40, fps)[-1] == -100.0  # past the samples
+    early = rm.loudness_db(x, sr, 4, fps, t0=-0.1)       # frames at −100, −60, −20, +20 ms
+    assert early[:3].tolist() == [-100.0] * 3             # windows wholly before sample 0 are
+    assert early[3] == pytest.approx(db[2], abs=0.2)     # empty, not the clip's end (x[:-k])
+
+
+def _old_loudness_r(samples, sr, gap_gt, fps):
+    """loudness_r as it was written before loudness_db existed (pinned behaviour)."""
+    x, half, env = samples.astype(np.float64), int(0.02 * sr), []
+    for t in range(len(gap_gt)):
+        c = int(round(t / fps * sr))
+        w = x[max(0, c - half): c + half]
+        env.append(10 * np.log10(np.mean(w ** 2) + 1e-10) if len(w) else -100.0)
+    return float(np.corrcoef(np.asarray(env), gap_gt)[0, 1])
 
 
 def test_loudness_r_is_the_correlation_of_the_envelope():
@@ -105,8 +122,7 @@ def test_loudness_r_is_the_correlation_of_the_envelope():
     x = (rng.normal(size=sr) * np.repeat(rng.uniform(0.01, 1, 25), sr // 25)).astype(np.float32)
     g = rng.normal(size=25)
     speech = rm.Audio(samples=x, sample_rate=sr, source="t")
-    env = rm.loudness_db(x, sr, 25, fps)
-    assert rm.loudness_r(speech, g, fps) == pytest.approx(np.corrcoef(env, g)[0, 1])
+    assert rm.loudness_r(speech, g, fps) == _old_loudness_r(x, sr, g, fps)
 
 
 def test_one_person_measures_halves_and_first_halves(monkeypatch):
@@ -124,3 +140,44 @@ def test_one_person_measures_halves_and_first_halves(monkeypatch):
     assert out["clips"] == 2
     assert out["within_mm"] == pytest.approx((3 + 1) / 2)
     assert out["between_mm"] == pytest.approx(2.0)
+
+
+def test_score_case_rows_oracle_and_gap_change(monkeypatch):
+    """score_case with a stand-in for animate: every style gives the same motion, whose
+    lips sit 1 mm below the truth's; the references' held poses differ."""
+    from types import SimpleNamespace as Obj
+
+    T = 12
+    rng = np.random.default_rng(2)
+    truth = rng.normal(scale=1e-3, size=(T, V, 3))
+    truth[:, 13, 1] += np.linspace(0, 4e-3, T)                  # the mouth opening up
+    pred = truth.copy()
+    pred[:, LIPS, 1] -= 1e-3
+
+    def fake_animate(speech, styles, lm, on_warning=None):
+        return Obj(num_frames=T, vertices=pred.copy(), template=np.zeros((V, 3)), fps=30.0)
+
+    monkeypatch.setattr(hp, "animate", fake_animate)
+    sr = 16000
+    case = Obj(truth=Obj(vertices=truth, template=np.zeros((V, 3)), fps=30.0),
+              speech=Obj(samples=rng.normal(size=sr).astype(np.float32), sample_rate=sr))
+    ref_full = Obj(style="own", reference=np.zeros((T, V, 3)))    # held pose at the template
+    ref_none = Obj(style="other", reference=np.zeros((2, V, 3)))  # too few frames for a pose
+    sets_full = {k: np.ones(T, bool) for k in hp.KINDS}
+    sets_none = {k: np.ones(2, bool) for k in hp.KINDS}
+    lower = np.ones(V)
+    out = hp.score_case(case, [(ref_full, sets_full), (ref_none, sets_none)], None, LIPS, lower)
+    assert set(out) == {"none", "oracle", *[f"{k} × {lam:g}" for k in hp.KINDS
+                                            for lam in hp.LAMBDAS]}
+    lve_none = out["none"][0][0]
+    assert lve_none == pytest.approx(1.0)                        # 1 mm everywhere on the lips
+    assert out["oracle"][0][0] == pytest.approx(0.0, abs=1e-9)   # the mean offset is all of it
+    assert out["oracle"][0][2] and not out["none"][0][2]
+    # the second reference has no held pose: untransferred, the same error as without
+    assert out["mean × 1"][1] == (pytest.approx(lve_none), 0.0, False)
+    # the first: its pose (the template) minus the animation's mean pose, added at full weight,
+    # moves the inner-lip gap (vertex 13 − 14) on every frame by that difference's gap
+    m = pred.mean(0)
+    assert out["mean × 1"][0][2]
+    assert out["mean × 1"][0][1] == pytest.approx(-1000 * (m[13, 1] - m[14, 1]))
+    assert out["mean × 0.5"][0][1] == pytest.approx(-500 * (m[13, 1] - m[14, 1]))
