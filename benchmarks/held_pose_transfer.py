@@ -134,12 +134,15 @@ def score_case(case: Any, refs: list[tuple[Any, dict[str, np.ndarray]]], lm: Any
     own). A style whose held pose has too few frames stays untransferred in its row."""
     truth = case.truth.vertices - case.truth.template
     sp = case.speech
+    # the speech is the same for every style: its loudness once (frame t's does not depend
+    # on how many frames are asked for)
+    loud = loudness_db(sp.samples, sp.sample_rate, len(truth), case.truth.fps)
     out: dict[str, list[tuple[float, float, bool]]] = {}
     for ref, sets in refs:
         pred = animate(sp, [ref.style], lm, on_warning=lambda m: None)
         T = min(pred.num_frames, len(truth))
         p, g = pred.vertices[:T] - pred.template, truth[:T]
-        own = frame_sets(p, loudness_db(sp.samples, sp.sample_rate, T, pred.fps))
+        own = frame_sets(p, loud[:T])
         closed = own["closed"]
         rows = {"none": (p, False),
                 "oracle": (transferred(p, g.mean(0), p.mean(0), 1.0, lower), True)}

@@ -31,20 +31,21 @@ FIGURE = _bench.IMAGES / "style_tradeoff.png"
 
 
 def recipes(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Per recipe (in first-seen order): seeds, the seed means of spread, best quarter and
-    margin, the fewest rendered speakers won by any seed (None if never measured)."""
-    out: dict[str, dict[str, Any]] = {}
+    """Per recipe (in first-seen order): its runs, seeds, the seed means of spread, best
+    quarter and margin, the fewest rendered speakers won by any seed (None if never
+    measured)."""
+    groups: dict[str, list[dict[str, Any]]] = {}
     for r in runs:
-        d = out.setdefault(r["recipe"], {"recipe": r["recipe"], "runs": []})
-        d["runs"].append(r)
-    for d in out.values():
-        rs = d.pop("runs")
+        groups.setdefault(r["recipe"], []).append(r)
+    out = []
+    for recipe, rs in groups.items():
         fe = [r["front_end_own_better"] for r in rs if r["front_end_own_better"] is not None]
-        d.update(seeds=len(rs), spread_pct=float(np.mean([r["spread_pct"] for r in rs])),
-                 best_quarter=float(np.mean([r["best_quarter"] for r in rs])),
-                 below_pct=float(np.mean([r["below_pct"] for r in rs])),
-                 front_end_min=min(fe) if fe else None)
-    return list(out.values())
+        out.append({"recipe": recipe, "runs": rs, "seeds": len(rs),
+                    "spread_pct": float(np.mean([r["spread_pct"] for r in rs])),
+                    "best_quarter": float(np.mean([r["best_quarter"] for r in rs])),
+                    "below_pct": float(np.mean([r["below_pct"] for r in rs])),
+                    "front_end_min": min(fe) if fe else None})
+    return out
 
 
 def meets(rec: dict[str, Any], bars: dict[str, Any]) -> dict[str, bool]:
@@ -75,8 +76,7 @@ def markdown(recs: list[dict[str, Any]], bars: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure(runs: list[dict[str, Any]], recs: list[dict[str, Any]], bars: dict[str, Any],
-           png: Path) -> None:
+def figure(recs: list[dict[str, Any]], bars: dict[str, Any], png: Path) -> None:
     """Each seed (dot) and each recipe's seed mean (diamond) on spread (x, %) against
     best-quarter clips (y), the corner meeting both bars shaded; written to ``png``."""
     import matplotlib
@@ -90,7 +90,7 @@ def figure(runs: list[dict[str, Any]], recs: list[dict[str, Any]], bars: dict[st
     cmap = plt.get_cmap("tab20")
     for i, rec in enumerate(recs):
         c = cmap(i % 20)
-        rs = [r for r in runs if r["recipe"] == rec["recipe"]]
+        rs = rec["runs"]
         ax.scatter([r["spread_pct"] for r in rs], [r["best_quarter"] for r in rs], s=18,
                    color=c, alpha=0.7, zorder=2)
         ax.scatter([rec["spread_pct"]], [rec["best_quarter"]], s=90, color=c, marker="D",
@@ -113,7 +113,7 @@ def main() -> None:
     _bench.parser(__doc__).parse_args()
     data = json.loads(RUNS.read_text())
     recs = recipes(data["runs"])
-    figure(data["runs"], recs, data["bars"], FIGURE)
+    figure(recs, data["bars"], FIGURE)
     text = markdown(recs, data["bars"])
     _bench.write_text(PAGE, text)
     print(text)
